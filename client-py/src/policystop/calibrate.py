@@ -1,0 +1,111 @@
+"""Per-step stop thresholds by functional conformal prediction (reference §7; FAIL-Detect, SAFE).
+
+From n_total held-out *successful* episodes (held-out demonstrations, fully offline, or successful
+policy rollouts disjoint from the test set), split at random (seeded) into
+- a band part: mu_t and sigma_t = mean and std of the aggregated prefix scores at step t, and
+- a conformal part of n episodes: nonconformity r_i = max_t (s_t - mu_t) / sigma_t,
+h = the ceil((n+1)(1-alpha))-th smallest r_i, and thr_t = mu_t + h * sigma_t.
+Under exchangeability a new successful episode crosses its thresholds (gets stopped) with
+probability <= alpha. That needs ceil((n+1)(1-alpha)) <= n, i.e. n >= 1/alpha - 1.
+
+Episodes shorter than the horizon: an episode contributes only the steps it has. Its r_i is the
+max over its own steps (that is exactly the event "stopped while it ran", so the guarantee holds),
+and mu_t, sigma_t use the band episodes still running at t; at steps where fewer than two band
+episodes run, mu and sigma hold their last value. sigma_t is floored at 1e-3 x its median over
+steps so that a step where all scores agree cannot make every threshold infinite.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from policystop.bundle import CALIBRATION_SOURCES, Calibration, load_bundle, set_calibration
+from policystop.detectors.base import score_episodes
+from policystop.detectors.common import Trajectory
+
+METHOD = "functional_conformal"
+SIGMA_FLOOR = 1e-3  # relative to the median sigma over steps
+
+
+class CalibrationError(ValueError):
+    """Calibration asked for what its episodes cannot give."""
+
+
+def min_conformal_episodes(alpha: float) -> int:
+    """The smallest n with ceil((n+1)(1-alpha)) <= n."""
+    return math.ceil(1.0 / alpha - 1.0 - 1e-9)
+
+
+def split_sizes(n_total: int, band_fraction: float) -> tuple[int, int]:
+    """(band, conformal) episode counts; the conformal part gets the rounding."""
+    n_band = int(band_fraction * n_total)
+    return n_band, n_total - n_band
+
+
+def band(episode_scores: Sequence[np.ndarray], horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """mu_t, sigma_t [horizon] over the episodes running at each step (see module doc)."""
+    padded = np.full((len(episode_scores), horizon), np.nan)
+    for i, scores in enumerate(episode_scores):
+        padded[i, :min(len(scores), horizon)] = scores[:horizon]
+    running = np.isfinite(padded).sum(axis=0)
+    mu, sigma = np.empty(horizon), np.empty(horizon)
+    for t in range(horizon):
+        if running[t] >= 2:
+            column = padded[np.isfinite(padded[:, t]), t]
+            mu[t], sigma[t] = column.mean(), column.std(ddof=1)
+        else:  # hold the last step that had enough episodes
+            mu[t], sigma[t] = mu[t - 1], sigma[t - 1]
+    floor = max(SIGMA_FLOOR * float(np.median(sigma)), 1e-12)
+    return mu, np.maximum(sigma, floor)
+
+
+def nonconformity(episode_scores: Sequence[np.ndarray], mu: np.ndarray,
+                  sigma: np.ndarray) -> np.ndarray:
+    """[n] max over each episode's own steps of (s_t - mu_t) / sigma_t."""
+    horizon = len(mu)
+    return np.array([np.max((s[:horizon] - mu[:len(s)]) / sigma[:len(s)]) for s in episode_scores])
+
+
+def functional_conformal(episode_scores: Sequence[np.ndarray], alpha: float, horizon: int,
+                         source: str, band_fraction: float = 0.5, seed: int = 0) -> Calibration:
+    """Thresholds [horizon] from aggregated prefix scores of held-out successful episodes."""
+    if source not in CALIBRATION_SOURCES:
+        raise CalibrationError(f"source {source!r} not in {CALIBRATION_SOURCES}")
+    if not 0.0 < alpha < 1.0:
+        raise CalibrationError(f"alpha {alpha} outside (0, 1)")
+    n_total = len(episode_scores)
+    n_band, n_conformal = split_sizes(n_total, band_fraction)
+    needed = min_conformal_episodes(alpha)
+    if n_band < 2 or n_conformal < needed:
+        enough = next(n for n in itertools.count(n_total + 1)
+                      if split_sizes(n, band_fraction)[0] >= 2
+                      and split_sizes(n, band_fraction)[1] >= needed)
+        raise CalibrationError(
+            f"alpha={alpha} needs >= {needed} conformal episodes (n >= 1/alpha - 1) and >= 2 for "
+            f"the band; {n_total} episodes split {band_fraction:.2f} give {n_band} band + "
+            f"{n_conformal} conformal. Provide at least {enough} episodes or raise alpha.")
+    order = np.random.default_rng(seed).permutation(n_total)
+    mu, sigma = band([episode_scores[i] for i in order[:n_band]], horizon)
+    residuals = np.sort(nonconformity([episode_scores[i] for i in order[n_band:]], mu, sigma))
+    rank = math.ceil((n_conformal + 1) * (1 - alpha))
+    h = residuals[rank - 1]
+    thresholds = mu + h * sigma
+    return Calibration(method=METHOD, alpha=alpha, n_episodes=n_total, source=source,
+                       thresholds=[float(x) for x in thresholds])
+
+
+def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory], alpha: float,
+                     source: str, band_fraction: float = 0.5, seed: int = 0) -> Calibration:
+    """Scores `episodes` with the bundle's exported module (as the server will), calibrates, and
+    writes the calibration into the bundle's manifest."""
+    module, manifest = load_bundle(directory)
+    scores = score_episodes(module, episodes, manifest.aggregation, manifest.max_horizon)
+    calibration = functional_conformal(scores, alpha, manifest.max_horizon, source,
+                                       band_fraction, seed)
+    set_calibration(directory, calibration)
+    return calibration

@@ -1,0 +1,99 @@
+"""Parallel collection of demonstrations into a replay-buffer zarr store.
+
+    collect(task, episodes, out, seed_start=0, workers=2, max_seeds=None, progress=True)
+        -> CollectReport
+
+Seeds seed_start, seed_start + 1, ... are run by `workers` processes (each builds its env once);
+results come back in seed order, so the store's content does not depend on the worker count.
+Only successful episodes are kept, each with its seed. The single writing process commits every
+few episodes (policystop.data), so an interrupted run leaves a valid store; running the same
+command again resumes after the last stored seed.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from policystop.data import Episode, EpisodeStore, EpisodeWriter
+from policystop.envs.registry import MAX_EPISODE_STEPS, TASKS, make_env
+
+GENERATOR = "scripted-demonstrator"
+
+_worker_env = None  # one env per worker process, built by _init_worker
+
+
+@dataclass
+class CollectReport:
+    task: str
+    kept: int            # successful episodes in the store after this run
+    attempted: int       # seeds run in this run
+    seconds: float
+    next_seed: int
+
+
+def _init_worker(task: str) -> None:
+    global _worker_env
+    _worker_env = make_env(task)
+
+
+def _run_seed(seed: int) -> tuple[int, bool, np.ndarray | None, np.ndarray | None]:
+    from policystop.experts import run_episode
+
+    result = run_episode(_worker_env, seed)
+    if not result.success:
+        return seed, False, None, None
+    return seed, True, result.states, result.actions
+
+
+def _resume_point(out: Path, task: str, seed_start: int) -> tuple[int, int]:
+    """(episodes already stored, first seed to run)."""
+    if not out.exists():
+        return 0, seed_start
+    store = EpisodeStore(out)
+    if store.attrs.get("task") not in (None, task):
+        raise ValueError(f"{out} holds task {store.attrs.get('task')!r}, not {task!r}")
+    if len(store) == 0:
+        return 0, seed_start
+    return len(store), max(seed_start, int(store.meta("seed").max()) + 1)
+
+
+def collect(task: str, episodes: int, out: str | Path, seed_start: int = 0, workers: int = 2,
+            max_seeds: int | None = None, progress: bool = True) -> CollectReport:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}")
+    out = Path(out)
+    kept, seed = _resume_point(out, task, seed_start)
+    max_seeds = max_seeds if max_seeds is not None else 3 * episodes
+    env = make_env(task)
+    attrs = {"task": task, "env_id": TASKS[task][0], "generator": GENERATOR,
+             "obs_dim": env.obs_dim, "act_dim": 7, "control_hz": 10,
+             "max_steps": MAX_EPISODE_STEPS, "seed_start": seed_start}
+    env.close()
+    started, attempted, kept_before = time.perf_counter(), 0, kept
+    context = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    with EpisodeWriter(out, attrs=attrs, flush_every=16) as writer, \
+            context.Pool(workers, initializer=_init_worker, initargs=(task,)) as pool, \
+            tqdm(total=episodes, initial=min(kept, episodes), disable=not progress,
+                 desc=f"collect {task}", unit="demo") as bar:
+        while kept < episodes and attempted < max_seeds:
+            # Small batches keep the workers busy without running far past the target.
+            batch = min(4 * workers, max_seeds - attempted)
+            seeds = range(seed, seed + batch)
+            for episode_seed, success, states, actions in pool.imap(_run_seed, seeds):
+                attempted += 1
+                seed = episode_seed + 1
+                if success and kept < episodes:
+                    writer.append(Episode(state=states, action=actions,
+                                          meta={"seed": episode_seed, "success": True}))
+                    kept += 1
+                    bar.update(1)
+                bar.set_postfix(success_rate=f"{(kept - kept_before) / attempted:.2f}")
+        writer.update_attrs({"next_seed": seed})
+    return CollectReport(task=task, kept=kept, attempted=attempted,
+                         seconds=time.perf_counter() - started, next_seed=seed)

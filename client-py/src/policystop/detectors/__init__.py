@@ -1,0 +1,37 @@
+"""The paper's six stopping detectors behind one interface (`Detector`), exported as bundles.
+
+    detector = make_detector("wm_mvt_flow", epochs_scale=0.5)
+    detector.fit(train_episodes, val_episodes, seed=0)     # demonstrations only
+    detector.score_prefixes(episode) -> np.ndarray [T]     # aggregated prefix scores
+    detector.export("models/feeding/wm_mvt_flow")          # bundle (docs/bundle-format.md)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from policystop.detectors.base import Detector, DetectorConfig, score_episodes, to_torchscript
+from policystop.detectors.cnn_ensemble import CNNEnsembleDetector
+from policystop.detectors.common import MAX_HORIZON, Trajectory, split_train_val
+from policystop.detectors.mlp_ensemble import MLPEnsembleDetector
+from policystop.detectors.mvt_flow import MVTFlowDetector
+from policystop.detectors.tranad import TranADDetector
+from policystop.detectors.vae import VAEDetector
+from policystop.detectors.wm_mvt_flow import WMMVTFlowDetector
+
+DETECTORS: dict[str, type[Detector]] = {cls.kind: cls for cls in (
+    MLPEnsembleDetector, CNNEnsembleDetector, MVTFlowDetector, WMMVTFlowDetector, VAEDetector,
+    TranADDetector)}
+KINDS = tuple(DETECTORS)
+
+
+def make_detector(kind: str, **config_overrides: Any) -> Detector:
+    """A detector of `kind` with its paper configuration, fields overridden by keyword."""
+    if kind not in DETECTORS:
+        raise ValueError(f"unknown detector kind {kind!r}; known: {', '.join(KINDS)}")
+    cls = DETECTORS[kind]
+    return cls(cls.config_class(**config_overrides))
+
+
+__all__ = ["DETECTORS", "KINDS", "MAX_HORIZON", "Detector", "DetectorConfig", "Trajectory",
+           "make_detector", "score_episodes", "split_train_val", "to_torchscript"]

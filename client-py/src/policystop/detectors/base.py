@@ -1,0 +1,99 @@
+"""The one interface every detector follows: fit on demonstrations, score prefixes, export a bundle.
+
+A detector's trained state is one `nn.Module` that already implements the bundle's module contract
+(docs/bundle-format.md): `forward(obs, act, lengths) -> [B, T]` raw prefix scores and
+`score_last(obs, act, lengths) -> [B]`, normalisation inside. Python scoring and the exported
+TorchScript therefore run the same code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from policystop.bundle import Manifest, aggregate, write_bundle
+from policystop.detectors.common import MAX_HORIZON, Trajectory, pad_episodes
+
+
+@dataclasses.dataclass
+class DetectorConfig:
+    """Fields every method's config has; each method adds its model and optimiser settings."""
+
+    epochs: int = 1
+    epochs_scale: float = 1.0  # multiplies `epochs` (and LR milestones): the time budget knob
+    horizon: int = MAX_HORIZON
+
+
+class Detector(ABC):
+    kind: ClassVar[str]
+    aggregation: ClassVar[str]  # "instantaneous" or "running_max", applied by the server
+    config_class: ClassVar[type[DetectorConfig]]
+
+    def __init__(self, config: DetectorConfig | None = None):
+        self.config = config if config is not None else self.config_class()
+        self.module: nn.Module | None = None  # the contract module, set by fit
+        self.training_info: dict[str, Any] = {}
+
+    def fit(self, train: Sequence[Trajectory], val: Sequence[Trajectory],
+            seed: int) -> dict[str, Any]:
+        """Trains on `train`, selects the epoch by the loss on `val` (demonstrations only)."""
+        started = time.perf_counter()
+        self.module = self._fit(list(train), list(val), seed).eval()
+        self.training_info.update(
+            kind=self.kind, seed=seed, n_train=len(train), n_val=len(val),
+            train_seconds=round(time.perf_counter() - started, 1),
+            config=dataclasses.asdict(self.config))
+        return self.training_info
+
+    @abstractmethod
+    def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int) -> nn.Module:
+        """Returns the trained contract module; records selection details in training_info."""
+
+    def score_prefixes(self, episode: Trajectory) -> np.ndarray:
+        """Aggregated prefix scores [T] of one episode, as the server would report them."""
+        return score_episodes(self._trained(), [episode], self.aggregation, self.config.horizon)[0]
+
+    def export(self, directory: str | os.PathLike, training: dict[str, Any] | None = None) -> Path:
+        """Writes the bundle `directory` (named after the detector) with no calibration yet."""
+        module = self._trained()
+        manifest = Manifest(kind=self.kind, obs_dim=module.scaler.obs_offset.numel(),
+                            act_dim=module.scaler.act_offset.numel(),
+                            max_horizon=self.config.horizon, aggregation=self.aggregation,
+                            training={**self.training_info, **(training or {})})
+        return write_bundle(directory, to_torchscript(module), manifest)
+
+    def _trained(self) -> nn.Module:
+        if self.module is None:
+            raise RuntimeError(f"{self.kind} detector is not trained")
+        return self.module
+
+
+def to_torchscript(module: nn.Module) -> torch.jit.ScriptModule:
+    """Scripts the contract module (all six methods script, so control flow stays dynamic:
+    any batch size and any T <= max_horizon work, which a trace would not guarantee)."""
+    return torch.jit.script(module.eval())
+
+
+@torch.no_grad()
+def score_episodes(module: nn.Module | torch.jit.ScriptModule, episodes: Sequence[Trajectory],
+                   aggregation: str, horizon: int = MAX_HORIZON,
+                   batch_size: int = 16) -> list[np.ndarray]:
+    """Aggregated prefix scores of each episode through `module.forward` (eager or TorchScript)."""
+    scores: list[np.ndarray] = []
+    for start in range(0, len(episodes), batch_size):
+        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon)
+        steps = int(lengths.max())
+        raw = module(obs[:, :steps], act[:, :steps], lengths)
+        # aggregation runs over valid steps only: a ragged batch's padded tail is cut afterwards
+        aggregated = aggregate(raw, aggregation).numpy()
+        scores.extend(aggregated[i, :int(n)].astype(np.float64) for i, n in enumerate(lengths))
+    return scores

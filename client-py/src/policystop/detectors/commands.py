@@ -1,0 +1,103 @@
+"""`policystop train-detectors` and `policystop calibrate` (argparse subcommands).
+
+    policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0
+    policystop calibrate --bundles models/feeding/ --episodes held-out.zarr --source demonstrations
+
+Each subcommand sets `func(args) -> int` as its argparse default; the CLI calls it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from policystop.bundle import CALIBRATION_SOURCES, MANIFEST_FILE
+from policystop.calibrate import calibrate_bundle
+from policystop.data import EpisodeStore
+from policystop.detectors import KINDS, Trajectory, make_detector, split_train_val
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    train = subparsers.add_parser(
+        "train-detectors", help="train stopping detectors on demonstrations and export bundles")
+    train.add_argument("--data", required=True, help="demonstrations (replay-buffer zarr)")
+    train.add_argument("--kinds", default="all", help=f"'all' or a comma list of {','.join(KINDS)}")
+    train.add_argument("--out", required=True, help="models directory; one bundle per kind")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--epochs-scale", type=float, default=1.0,
+                       help="multiplies every method's epoch count (the training-time budget)")
+    train.add_argument("--val-fraction", type=float, default=0.1,
+                       help="demonstrations held out for model selection")
+    train.set_defaults(func=train_detectors)
+
+    calibrate = subparsers.add_parser(
+        "calibrate", help="per-step stop thresholds by functional conformal prediction")
+    calibrate.add_argument("--bundles", required=True, help="models directory (or one bundle)")
+    calibrate.add_argument("--episodes", required=True,
+                           help="held-out successful episodes (zarr), disjoint from the test set")
+    calibrate.add_argument("--source", required=True, choices=CALIBRATION_SOURCES)
+    calibrate.add_argument("--alpha", type=float, default=0.05, help="false-stop rate bound")
+    calibrate.add_argument("--band-fraction", type=float, default=0.5,
+                           help="share of the episodes that fits the band mu_t, sigma_t")
+    calibrate.add_argument("--seed", type=int, default=0, help="seed of the band/conformal split")
+    calibrate.set_defaults(func=calibrate_bundles)
+
+
+def read_episodes(path: str | Path, successful_only: bool) -> list[Trajectory]:
+    store = EpisodeStore(path)
+    return [Trajectory(e.state, e.action) for e in store
+            if not successful_only or bool(e.meta["success"])]
+
+
+def data_sha256(episodes: list[Trajectory]) -> str:
+    digest = hashlib.sha256()
+    for e in episodes:
+        digest.update(np.ascontiguousarray(e.obs, dtype=np.float32).tobytes())
+        digest.update(np.ascontiguousarray(e.act, dtype=np.float32).tobytes())
+    return digest.hexdigest()
+
+
+def parse_kinds(text: str) -> list[str]:
+    kinds = list(KINDS) if text == "all" else [k.strip() for k in text.split(",") if k.strip()]
+    unknown = sorted(set(kinds) - set(KINDS))
+    if unknown:
+        raise SystemExit(f"unknown detector kinds {unknown}; known: {', '.join(KINDS)}")
+    return kinds
+
+
+def train_detectors(args: argparse.Namespace) -> int:
+    kinds = parse_kinds(args.kinds)
+    demos = read_episodes(args.data, successful_only=True)
+    train, val = split_train_val(demos, args.val_fraction, args.seed)
+    provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),
+                      val_fraction=args.val_fraction)
+    for kind in kinds:
+        detector = make_detector(kind, epochs_scale=args.epochs_scale)
+        info = detector.fit(train, val, seed=args.seed)
+        path = detector.export(Path(args.out) / kind, training=provenance)
+        print(json.dumps(dict(kind=kind, bundle=str(path), train_seconds=info["train_seconds"],
+                              best_epoch=info["best_epoch"], best_val_loss=info["best_val_loss"])),
+              flush=True)
+    return 0
+
+
+def calibrate_bundles(args: argparse.Namespace) -> int:
+    root = Path(args.bundles)
+    bundles = [root] if (root / MANIFEST_FILE).exists() else sorted(
+        p.parent for p in root.glob(f"*/{MANIFEST_FILE}"))
+    if not bundles:
+        raise SystemExit(f"no bundles under {root}")
+    # only successes calibrate a false-stop bound; demonstrations are successes by construction
+    episodes = read_episodes(args.episodes, successful_only=True)
+    for bundle in bundles:
+        calibration = calibrate_bundle(bundle, episodes, args.alpha, args.source,
+                                       args.band_fraction, args.seed)
+        print(json.dumps(dict(bundle=str(bundle), alpha=calibration.alpha,
+                              source=calibration.source, n_episodes=calibration.n_episodes,
+                              threshold_first=calibration.thresholds[0],
+                              threshold_last=calibration.thresholds[-1])), flush=True)
+    return 0

@@ -1,0 +1,228 @@
+"""Pieces every detector shares: episodes, feature scaling, masking, batching, seeding, selection.
+
+Masking convention (fixes the original's padding-before-normalisation mistake, reference §6):
+signals are scaled first, then every position a model must not see is set to zero and a mask
+channel (1 = observed, 0 = masked) tells the model which zeros are data and which are padding.
+A prefix of length k therefore looks exactly like an episode that ended after k steps.
+"""
+
+from __future__ import annotations
+
+import copy
+import random
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+MAX_HORIZON = 200  # the study's episode limit (reference §1); every sequence model sees 200 steps
+
+
+class Trajectory(NamedTuple):
+    """One episode as detectors see it: obs[t] is the observation before act[t]."""
+
+    obs: np.ndarray  # [T, obs_dim]
+    act: np.ndarray  # [T, act_dim]
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seeds python, numpy and torch; returns a torch generator for the caller's own draws."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def split_train_val(episodes: Sequence[Trajectory], val_fraction: float,
+                    seed: int) -> tuple[list[Trajectory], list[Trajectory]]:
+    """A seeded random split of demonstrations; model selection only ever sees the val part."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction {val_fraction} outside (0, 1)")
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    n_val = max(1, int(round(val_fraction * len(episodes))))
+    if n_val >= len(episodes):
+        raise ValueError(f"{len(episodes)} episodes leave nothing to train on")
+    return [episodes[i] for i in order[n_val:]], [episodes[i] for i in order[:n_val]]
+
+
+def pad_episodes(episodes: Sequence[Trajectory], horizon: int = MAX_HORIZON,
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stacks episodes into zero-padded obs [E,H,Do], act [E,H,Da] and lengths [E] (int64).
+
+    Steps beyond `horizon` are dropped: the study's episodes never exceed 200 steps.
+    """
+    lengths = torch.tensor([min(len(e.obs), horizon) for e in episodes], dtype=torch.int64)
+    if (lengths < 1).any():
+        raise ValueError("empty episode")
+    obs_dim, act_dim = episodes[0].obs.shape[1], episodes[0].act.shape[1]
+    obs = torch.zeros(len(episodes), horizon, obs_dim)
+    act = torch.zeros(len(episodes), horizon, act_dim)
+    for i, e in enumerate(episodes):
+        n = int(lengths[i])
+        obs[i, :n] = torch.as_tensor(np.asarray(e.obs[:n], dtype=np.float32))
+        act[i, :n] = torch.as_tensor(np.asarray(e.act[:n], dtype=np.float32))
+    return obs, act, lengths
+
+
+MIN_SCALE = 1e-4  # a feature constant in the demos must not divide by zero
+
+
+class FeatureScaler(nn.Module):
+    """(x - offset) / scale per feature of obs and act, with statistics from training demos only.
+
+    Stored as buffers so the exported module carries its own normalisation.
+    """
+
+    def __init__(self, obs_offset: torch.Tensor, obs_scale: torch.Tensor,
+                 act_offset: torch.Tensor, act_scale: torch.Tensor):
+        super().__init__()
+        self.register_buffer("obs_offset", obs_offset.float())
+        self.register_buffer("obs_scale", obs_scale.float().clamp_min(MIN_SCALE))
+        self.register_buffer("act_offset", act_offset.float())
+        self.register_buffer("act_scale", act_scale.float().clamp_min(MIN_SCALE))
+
+    @classmethod
+    def standard(cls, episodes: Sequence[Trajectory]) -> "FeatureScaler":
+        """Zero mean, unit variance over all demonstration steps."""
+        obs, act = _all_steps(episodes)
+        return cls(obs.mean(0), obs.std(0), act.mean(0), act.std(0))
+
+    @classmethod
+    def min_max(cls, episodes: Sequence[Trajectory]) -> "FeatureScaler":
+        """Maps the demonstrations' range of each feature to [0, 1] (Tran-AD's normalisation)."""
+        obs, act = _all_steps(episodes)
+        obs_min, act_min = obs.min(0).values, act.min(0).values
+        return cls(obs_min, obs.max(0).values - obs_min, act_min, act.max(0).values - act_min)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return (obs - self.obs_offset) / self.obs_scale, (act - self.act_offset) / self.act_scale
+
+
+def _all_steps(episodes: Sequence[Trajectory]) -> tuple[torch.Tensor, torch.Tensor]:
+    def stack(arrays):
+        return torch.as_tensor(np.concatenate([a[:MAX_HORIZON] for a in arrays]),
+                               dtype=torch.float32)
+    return stack([e.obs for e in episodes]), stack([e.act for e in episodes])
+
+
+def masked_signals(obs_n: torch.Tensor, act_n: torch.Tensor, lengths: torch.Tensor,
+                   horizon: int, even_channels: bool) -> torch.Tensor:
+    """Scaled obs [B,T,Do] and act [B,T,Da] -> channels-first signals [B, C, horizon].
+
+    C = Do + Da + 1 mask channel (+1 zero channel when `even_channels`, for the flows' coupling
+    split). Positions t >= lengths[b] and t >= T are zero in every channel, including the mask.
+    """
+    steps = obs_n.shape[1]
+    observed = torch.arange(steps, device=obs_n.device)[None, :, None] < lengths[:, None, None]
+    zero = torch.zeros((), dtype=obs_n.dtype, device=obs_n.device)
+    # `where`, not a product: padding may hold anything, even nan, and must leave no trace
+    parts = [torch.where(observed, obs_n, zero), torch.where(observed, act_n, zero),
+             observed.to(obs_n.dtype)]
+    if even_channels and (obs_n.shape[2] + act_n.shape[2] + 1) % 2 == 1:
+        parts.append(torch.zeros_like(parts[2]))
+    x = torch.cat(parts, dim=2).transpose(1, 2)
+    return nn.functional.pad(x, (0, horizon - steps))
+
+
+def episode_signals(episodes: Sequence[Trajectory], scaler: FeatureScaler, horizon: int,
+                    even_channels: bool) -> torch.Tensor:
+    """Masked, scaled signals [E, C, horizon] of whole episodes (the sequence models' input)."""
+    obs, act, lengths = pad_episodes(episodes, horizon)
+    with torch.no_grad():
+        obs_n, act_n = scaler(obs, act)
+        return masked_signals(obs_n, act_n, lengths, horizon, even_channels)
+
+
+def keep_prefix(signals: torch.Tensor, prefix_lengths: torch.Tensor) -> torch.Tensor:
+    """Zeros every position >= prefix_lengths[n] of signals [N, C, H] (mask channel included)."""
+    horizon = signals.shape[2]
+    kept = torch.arange(horizon, device=signals.device)[None, :] < prefix_lengths[:, None]
+    return signals * kept[:, None, :].to(signals.dtype)
+
+
+def all_prefix_lengths(lengths: torch.Tensor, steps: int) -> torch.Tensor:
+    """[B, T] prefix length min(t + 1, lengths[b]): prefixes past an episode's end repeat its last.
+
+    Clamping keeps the ignored outputs (t >= lengths[b]) finite and free of padding.
+    """
+    t = torch.arange(1, steps + 1, device=lengths.device)[None, :]
+    return torch.minimum(t, lengths[:, None])
+
+
+class MaskedSequenceScorer(nn.Module):
+    """The module contract for a model that scores whole (masked) 200-step sequences.
+
+    `core` maps masked signals [N, C, horizon] to one raw score per sequence [N]. `forward` scores
+    every prefix by building its masked copy (batched, `chunk` copies at a time), so a non-causal
+    model never sees the future; `score_last` builds only the one copy it needs.
+    """
+
+    def __init__(self, scaler: FeatureScaler, core: nn.Module, horizon: int, even_channels: bool,
+                 chunk: int = 64):
+        super().__init__()
+        self.scaler = scaler
+        self.core = core
+        self.horizon = horizon
+        self.even_channels = even_channels
+        self.chunk = chunk
+
+    def signals(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        obs_n, act_n = self.scaler(obs, act)
+        return masked_signals(obs_n, act_n, lengths, self.horizon, self.even_channels)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        batch, steps = obs.shape[0], obs.shape[1]
+        signals = self.signals(obs, act, lengths)
+        prefix = all_prefix_lengths(lengths, steps).reshape(-1)
+        owner = torch.arange(batch, device=obs.device).repeat_interleave(steps)
+        scores: list[torch.Tensor] = []
+        for start in range(0, batch * steps, self.chunk):
+            end = min(start + self.chunk, batch * steps)
+            scores.append(self.core(keep_prefix(signals[owner[start:end]], prefix[start:end])))
+        return torch.cat(scores).reshape(batch, steps)
+
+    @torch.jit.export
+    def score_last(self, obs: torch.Tensor, act: torch.Tensor,
+                   lengths: torch.Tensor) -> torch.Tensor:
+        return self.core(self.signals(obs, act, lengths))
+
+
+def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-element Gaussian negative log-likelihood without the constant."""
+    return 0.5 * (log_var + (target - mean) ** 2 * torch.exp(-log_var))
+
+
+def soft_bound(log_var: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """Smoothly clamps the predicted log-variance into [low, high] (PETS/MBPO style)."""
+    log_var = high - nn.functional.softplus(high - log_var)
+    return low + nn.functional.softplus(log_var - low)
+
+
+class BestOnValidation:
+    """Keeps the weights of the epoch with the lowest validation loss (demonstrations only)."""
+
+    def __init__(self, model: nn.Module):
+        self.model = model
+        self.best_loss = float("inf")
+        self.best_epoch = -1
+        self.best_state = copy.deepcopy(model.state_dict())
+
+    def update(self, epoch: int, val_loss: float) -> None:
+        if val_loss < self.best_loss:
+            self.best_loss, self.best_epoch = val_loss, epoch
+            self.best_state = copy.deepcopy(self.model.state_dict())
+
+    def restore(self) -> None:
+        self.model.load_state_dict(self.best_state)
+
+
+def adamw(parameters, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW, so the weight decay is really applied (the original declared it and never did);
+    the fused kernel costs a third less per step than the default on a small CPU model."""
+    return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def scaled_epochs(epochs: int, epochs_scale: float) -> int:
+    return max(1, int(round(epochs * epochs_scale)))

@@ -1,0 +1,20 @@
+"""Caregiving simulation: four pybullet tasks with the AssistiveGym interface.
+
+    TASKS                                     short name -> (gymnasium id, entry point)
+    make_env(task, render_mode=None, terminate_on_success=True, max_steps=200) -> CaregivingEnv
+    gymnasium.make("policystop/Feeding-v0")   also BedBathing-v0, ScratchItch-v0,
+                                              ArmManipulation-v0 (registered on import)
+    CaregivingEnv: reset(seed=...) -> (obs, info); step(a) -> (obs, reward, terminated,
+        truncated, info); render() -> uint8 [H, W, 3] with render_mode="rgb_array";
+        attributes task, obs_dim, human, robot, client; helpers tool_pose(), joint_positions()
+    INFO_KEYS                                 the info keys of docs/dataset-format.md
+    policystop.envs.assistive_gym.AssistiveGymAdapter   the real AssistiveGym, when installed
+"""
+
+from policystop.envs.base import INFO_KEYS, CaregivingEnv
+from policystop.envs.registry import MAX_EPISODE_STEPS, TASKS, env_class, make_env, register_all
+
+register_all()
+
+__all__ = ["INFO_KEYS", "MAX_EPISODE_STEPS", "TASKS", "CaregivingEnv", "env_class", "make_env",
+           "register_all"]

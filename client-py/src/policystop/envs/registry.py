@@ -1,0 +1,37 @@
+"""Task names, gymnasium ids and constructors."""
+
+from __future__ import annotations
+
+import importlib
+
+import gymnasium as gym
+
+# short name -> (gymnasium id, "module:Class")
+TASKS = {
+    "feeding": ("policystop/Feeding-v0", "policystop.envs.feeding:FeedingEnv"),
+    "bed_bathing": ("policystop/BedBathing-v0", "policystop.envs.bed_bathing:BedBathingEnv"),
+    "scratch_itch": ("policystop/ScratchItch-v0", "policystop.envs.scratch_itch:ScratchItchEnv"),
+    "arm_manipulation": ("policystop/ArmManipulation-v0",
+                         "policystop.envs.arm_manipulation:ArmManipulationEnv"),
+}
+MAX_EPISODE_STEPS = 200
+
+
+def env_class(task: str):
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
+    module, name = TASKS[task][1].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def make_env(task: str, **kwargs):
+    """The bare env (no gymnasium wrappers), e.g. make_env("feeding", render_mode="rgb_array")."""
+    return env_class(task)(**kwargs)
+
+
+def register_all() -> None:
+    """Register the four ids with gymnasium (idempotent)."""
+    for env_id, entry_point in TASKS.values():
+        if env_id not in gym.registry:
+            # The env truncates at 200 steps itself; gymnasium's TimeLimit would duplicate it.
+            gym.register(id=env_id, entry_point=entry_point, disable_env_checker=True)

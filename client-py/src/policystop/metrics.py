@@ -1,0 +1,120 @@
+"""Evaluation metrics of the study (reference §1) and of the deployed, calibrated monitor.
+
+Positive class = anomaly (a failed rollout), higher score = more anomalous.
+
+- `roc_curve` / `auroc`: the ROC curve and its trapezoidal area, as sklearn's `roc_curve` + `auc`.
+- `fpr_at_tpr`: the FPR where the ROC first reaches the target TPR (0.95), linearly interpolated
+  between the two ROC points around it.
+- Milestones: prefix scores are compared at absolute steps 20/40/60/100/150/200 (10..100 % of the
+  200-step limit); an episode shorter than a milestone contributes its final score.
+- Deployed view at per-step thresholds: an episode is stopped at the first step t whose prefix
+  score exceeds thresholds[t]; TPR = failures stopped, false-stop rate = successes stopped, mean
+  detection step over the stopped failures (0-based index of the step that triggers the stop).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+MILESTONES = (20, 40, 60, 100, 150, 200)
+
+
+def _check(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    labels, scores = np.asarray(labels).astype(bool), np.asarray(scores, dtype=np.float64)
+    if labels.shape != scores.shape or labels.ndim != 1:
+        raise ValueError(f"labels {labels.shape} and scores {scores.shape}: need equal 1-D shapes")
+    if not np.isfinite(scores).all():
+        raise ValueError("scores must be finite")
+    if labels.all() or not labels.any():
+        raise ValueError("the ROC needs at least one anomaly and one normal episode")
+    return labels, scores
+
+
+def roc_curve(labels: Sequence[bool],
+              scores: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(fpr, tpr, thresholds) at every distinct score, highest threshold first, from (0, 0).
+
+    thresholds[0] = +inf (nothing flagged); point i flags the episodes with score >= thresholds[i].
+    """
+    labels, scores = _check(np.asarray(labels), np.asarray(scores))
+    order = np.argsort(-scores, kind="mergesort")
+    sorted_scores, sorted_labels = scores[order], labels[order]
+    group_ends = np.r_[np.flatnonzero(np.diff(sorted_scores)), len(scores) - 1]
+    true_positives = np.cumsum(sorted_labels)[group_ends]
+    false_positives = group_ends + 1 - true_positives
+    tpr = np.r_[0.0, true_positives / labels.sum()]
+    fpr = np.r_[0.0, false_positives / (~labels).sum()]
+    return fpr, tpr, np.r_[np.inf, sorted_scores[group_ends]]
+
+
+def auroc(labels: Sequence[bool], scores: Sequence[float]) -> float:
+    fpr, tpr, _ = roc_curve(labels, scores)
+    return float(np.trapezoid(tpr, fpr))
+
+
+def fpr_at_tpr(labels: Sequence[bool], scores: Sequence[float], target_tpr: float = 0.95) -> float:
+    fpr, tpr, _ = roc_curve(labels, scores)
+    i = int(np.searchsorted(tpr, target_tpr, side="left"))  # first point with tpr >= target
+    if tpr[i] == target_tpr:
+        return float(fpr[i])
+    fraction = (target_tpr - tpr[i - 1]) / (tpr[i] - tpr[i - 1])
+    return float(fpr[i - 1] + fraction * (fpr[i] - fpr[i - 1]))
+
+
+def milestone_scores(episode_scores: Sequence[np.ndarray],
+                     milestones: Sequence[int] = MILESTONES) -> np.ndarray:
+    """[E, M]: each episode's prefix score after `milestone` steps, its final one if shorter."""
+    return np.array([[scores[min(m, len(scores)) - 1] for m in milestones]
+                     for scores in episode_scores], dtype=np.float64)
+
+
+@dataclass
+class MilestoneMetrics:
+    milestone: int  # absolute step
+    auroc: float
+    fpr_at_tpr95: float
+
+
+def milestone_metrics(episode_scores: Sequence[np.ndarray], labels: Sequence[bool],
+                      milestones: Sequence[int] = MILESTONES) -> list[MilestoneMetrics]:
+    """The paper's table row for one method: AUROC and FPR@TPR95 at each milestone."""
+    at_milestone = milestone_scores(episode_scores, milestones)
+    return [MilestoneMetrics(m, auroc(labels, column), fpr_at_tpr(labels, column))
+            for m, column in zip(milestones, at_milestone.T)]
+
+
+def stop_steps(episode_scores: Sequence[np.ndarray], thresholds: Sequence[float]) -> np.ndarray:
+    """[E] index of the first step whose score exceeds its threshold, -1 where never stopped."""
+    thresholds = np.asarray(thresholds, dtype=np.float64)
+    steps = np.full(len(episode_scores), -1, dtype=np.int64)
+    for i, scores in enumerate(episode_scores):
+        n = min(len(scores), len(thresholds))
+        above = np.flatnonzero(np.asarray(scores[:n]) > thresholds[:n])
+        if above.size:
+            steps[i] = above[0]
+    return steps
+
+
+@dataclass
+class DeployedMetrics:
+    tpr: float  # failures stopped
+    false_stop_rate: float  # successes stopped (conformal calibration bounds it by alpha)
+    mean_detection_step: float  # over stopped failures; nan if none was stopped
+    n_failures: int
+    n_successes: int
+
+
+def deployed_metrics(episode_scores: Sequence[np.ndarray], labels: Sequence[bool],
+                     thresholds: Sequence[float]) -> DeployedMetrics:
+    labels = np.asarray(labels).astype(bool)
+    stopped_at = stop_steps(episode_scores, thresholds)
+    stopped = stopped_at >= 0
+    caught = stopped & labels
+    return DeployedMetrics(
+        tpr=float(caught.sum() / max(labels.sum(), 1)),
+        false_stop_rate=float((stopped & ~labels).sum() / max((~labels).sum(), 1)),
+        mean_detection_step=float(stopped_at[caught].mean()) if caught.any() else float("nan"),
+        n_failures=int(labels.sum()), n_successes=int((~labels).sum()))

@@ -1,0 +1,142 @@
+"""Roll a trained policy out in its simulated task and record labelled test episodes.
+
+Every episode is fully determined by its seed and the checkpoint: the env is reset with the
+seed and the policy's sampling generator is seeded with the same number. Episodes end at the
+first success or after MAX_EPISODE_STEPS steps. Worker processes each hold one env and one
+policy; results come back in seed order, so the store does not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from policystop.data import Episode, EpisodeWriter
+from policystop.envs import INFO_KEYS, TASKS
+
+from .diffusion import DiffusionPolicy, load_checkpoint
+from .labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, failure_label, unsafe_label
+from .runner import PolicyController
+
+
+def env_id_of(task: str) -> str:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+    return TASKS[task][0]
+
+
+def make_env(task: str) -> gym.Env:
+    return gym.make(env_id_of(task))
+
+
+def _step_array(values: list) -> np.ndarray:
+    array = np.asarray(values)
+    return array.astype(np.float32) if array.dtype.kind == "f" else array
+
+
+def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episode:
+    """One recorded episode: obs and action per step, every documented `info` signal under
+    `data` (the info of the step that executed the action), seed and labels under `meta`."""
+    obs, _ = env.reset(seed=seed)
+    controller.reset(seed)
+    states, actions = [], []
+    infos: dict[str, list] = {key: [] for key in INFO_KEYS}
+    for _ in range(MAX_EPISODE_STEPS):
+        action = controller.act(obs)
+        states.append(np.asarray(obs, dtype=np.float32))
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        for key in INFO_KEYS:
+            infos[key].append(info[key])
+        # End at the first success even where the env's own termination is switched off.
+        if terminated or truncated or info["success"]:
+            break
+    signals = {key: _step_array(values) for key, values in infos.items()}
+    return Episode(
+        state=np.stack(states),
+        action=np.stack(actions).astype(np.float32),
+        data=signals,
+        meta={
+            "seed": seed,
+            "success": bool(signals["success"].any()),
+            "failure": failure_label(signals["success"]),
+            "unsafe": unsafe_label(signals),
+        },
+    )
+
+
+# Per-process env and controller, built once by the pool initializer (multiprocessing's idiom).
+_worker: dict = {}
+
+
+def _start_worker(policy_path: str, task: str, device: str) -> None:
+    torch.set_num_threads(1)  # one core per worker; the workers are the parallelism
+    _worker["env"] = make_env(task)
+    _worker["controller"] = PolicyController(DiffusionPolicy.from_checkpoint(policy_path, device))
+
+
+def _run_seed(seed: int) -> Episode:
+    return run_episode(_worker["env"], _worker["controller"], seed)
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def rollout(
+    policy_path: str | Path,
+    out_path: str | Path,
+    *,
+    episodes: int,
+    seed_start: int,
+    workers: int = 2,
+    task: str | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> list[Episode]:
+    """Run seeds seed_start … seed_start + episodes - 1 and write them to a new store at `out_path`.
+
+    Episodes are committed to the store as they arrive, so an interrupted run keeps its
+    finished episodes.
+    """
+    checkpoint = load_checkpoint(policy_path, device)
+    task = task or checkpoint["config"]["task"]
+    env_id = env_id_of(task)
+    seeds = list(range(seed_start, seed_start + episodes))
+    initargs = (str(policy_path), task, device)
+    attrs = {
+        "task": task,
+        "env_id": env_id,
+        "generator": {
+            "kind": "diffusion_policy",
+            "checkpoint": str(policy_path),
+            "checkpoint_sha256": file_sha256(policy_path),
+            "iteration": checkpoint["iteration"],
+            "sampling_seed": "the episode's reset seed",
+        },
+        "seeds": {"start": seed_start, "count": episodes},
+        "max_episode_steps": MAX_EPISODE_STEPS,
+        "safety_limits": SAFETY_LIMITS,
+        "info_alignment": "data/<info key>[t] is the info of the step that executed data/action[t]",
+    }
+    bar = dict(total=len(seeds), desc=f"rollout {task}", disable=not progress, dynamic_ncols=True)
+    recorded = []
+    with EpisodeWriter(out_path, mode="w", attrs=attrs) as writer:
+        if workers <= 1:
+            _start_worker(*initargs)
+            for seed in tqdm(seeds, **bar):
+                recorded.append(_run_seed(seed))
+                writer.append(recorded[-1])
+        else:
+            # spawn: a fresh interpreter per worker, no forked pybullet or torch thread state.
+            with multiprocessing.get_context("spawn").Pool(workers, _start_worker, initargs) as pool:
+                for episode in tqdm(pool.imap(_run_seed, seeds), **bar):
+                    recorded.append(episode)
+                    writer.append(episode)
+    return recorded

@@ -1,0 +1,125 @@
+"""Each detector: separates a planted anomaly, exports a bundle that scores like the trained
+module, ignores padding, never looks at the future, and is deterministic."""
+
+import numpy as np
+import pytest
+import torch
+from synthetic import ACT_DIM, OBS_DIM, episodes
+
+from policystop.bundle import aggregate, load_bundle
+from policystop.detectors import KINDS, MAX_HORIZON, make_detector, score_episodes
+from policystop.detectors.common import pad_episodes
+from policystop.metrics import auroc
+
+
+@pytest.fixture(scope="module")
+def bundles(trained, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bundles")
+    return {kind: load_bundle(detector.export(root / kind)) for kind, detector in trained.items()}
+
+
+def random_batch(batch: int, steps: int, seed: int):
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, steps, OBS_DIM, generator=generator)
+    act = torch.randn(batch, steps, ACT_DIM, generator=generator)
+    lengths = torch.randint(1, steps + 1, (batch,), generator=generator)
+    lengths[0] = steps
+    return obs, act, lengths
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_scores_separate_a_planted_anomaly(trained, kind):
+    normal, anomalous = episodes(seed=2, n=12), episodes(seed=3, n=12, anomalous=True)
+    final = [trained[kind].score_prefixes(e)[-1] for e in normal + anomalous]
+    assert auroc([0] * 12 + [1] * 12, final) >= 0.8
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_bundle_manifest_describes_the_detector(bundles, trained, kind):
+    _, manifest = bundles[kind]
+    assert (manifest.kind, manifest.obs_dim, manifest.act_dim, manifest.max_horizon) == (
+        kind, OBS_DIM, ACT_DIM, MAX_HORIZON)
+    assert manifest.aggregation == trained[kind].aggregation
+    assert manifest.calibration is None
+    assert manifest.training["seed"] == 0 and manifest.training["n_train"] == 32
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("batch,steps", [(1, 1), (3, 7), (1, 200), (3, 200)])
+def test_exported_module_matches_training_module(bundles, trained, kind, batch, steps):
+    module, _ = bundles[kind]
+    obs, act, lengths = random_batch(batch, steps, seed=batch * 1000 + steps)
+    with torch.no_grad():
+        eager = trained[kind].module(obs, act, lengths)
+        exported = module(obs, act, lengths)
+        last = module.score_last(obs, act, lengths)
+    assert exported.shape == (batch, steps) and exported.dtype == torch.float32
+    assert torch.isfinite(exported).all()
+    torch.testing.assert_close(exported, eager, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(last, exported[torch.arange(batch), lengths - 1],
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_padding_changes_no_score(bundles, kind):
+    module, _ = bundles[kind]
+    obs, act, lengths = random_batch(3, 60, seed=7)
+    lengths = torch.tensor([60, 31, 5])
+    garbage_obs, garbage_act = obs.clone(), act.clone()
+    for b, n in enumerate(lengths):
+        garbage_obs[b, n:] = 1e3 * torch.randn(60 - n, OBS_DIM)
+        garbage_act[b, n:] = float("nan")
+    with torch.no_grad():
+        clean, dirty = module(obs, act, lengths), module(garbage_obs, garbage_act, lengths)
+        clean_last = module.score_last(obs, act, lengths)
+        dirty_last = module.score_last(garbage_obs, garbage_act, lengths)
+    valid = torch.arange(60)[None, :] < lengths[:, None]
+    torch.testing.assert_close(dirty[valid], clean[valid], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dirty_last, clean_last, rtol=1e-5, atol=1e-5)
+    # a shorter T (the server may send only what it has) scores the same prefixes
+    with torch.no_grad():
+        short = module(obs[1:2, :31], act[1:2, :31], lengths[1:2])
+    torch.testing.assert_close(short[0], clean[1, :31], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_prefix_score_never_sees_the_future(bundles, kind):
+    module, _ = bundles[kind]
+    obs, act, _ = random_batch(1, 80, seed=11)
+    lengths = torch.tensor([80])
+    for t in (0, 19, 40, 78):
+        future_obs, future_act = obs.clone(), act.clone()
+        future_obs[0, t + 1] += 5.0
+        future_act[0, t + 1] -= 5.0
+        with torch.no_grad():
+            before, after = module(obs, act, lengths), module(future_obs, future_act, lengths)
+        torch.testing.assert_close(after[0, :t + 1], before[0, :t + 1], rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(after[0, t + 1:], before[0, t + 1:]), "perturbation must matter"
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_scores_are_deterministic_and_aggregated(bundles, trained, kind):
+    module, manifest = bundles[kind]
+    episode = episodes(seed=4, n=1)[0]
+    first, second = trained[kind].score_prefixes(episode), trained[kind].score_prefixes(episode)
+    np.testing.assert_array_equal(first, second)
+    obs, act, lengths = pad_episodes([episode])
+    raw = module(obs[:, :len(episode.obs)], act[:, :len(episode.obs)], lengths)
+    np.testing.assert_allclose(first, aggregate(raw, manifest.aggregation)[0].detach().numpy(),
+                               rtol=1e-5, atol=1e-6)
+    batched = score_episodes(module, episodes(seed=4, n=3), manifest.aggregation)
+    np.testing.assert_allclose(batched[0], first, rtol=1e-5, atol=1e-6)
+
+
+def test_same_seed_trains_the_same_detector(demos):
+    train, val = demos
+    a, b = (make_detector("mlp_ensemble", epochs=2) for _ in range(2))
+    a.fit(train, val, seed=3)
+    b.fit(train, val, seed=3)
+    episode = episodes(seed=5, n=1)[0]
+    np.testing.assert_array_equal(a.score_prefixes(episode), b.score_prefixes(episode))
+
+
+def test_unknown_kind_is_refused():
+    with pytest.raises(ValueError, match="unknown detector kind"):
+        make_detector("isolation_forest")

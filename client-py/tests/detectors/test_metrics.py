@@ -1,0 +1,85 @@
+"""Our ROC metrics equal sklearn's on the same scores; milestones and the deployed view."""
+
+import numpy as np
+import pytest
+from sklearn.metrics import auc, roc_curve as sk_roc_curve
+
+from policystop.metrics import (MILESTONES, auroc, deployed_metrics, fpr_at_tpr, milestone_metrics,
+                                milestone_scores, roc_curve, stop_steps)
+
+
+def sklearn_fpr_at_tpr(labels, scores, target=0.95):
+    """Reference: the sklearn curve, FPR interpolated where TPR first reaches the target."""
+    fpr, tpr, _ = sk_roc_curve(labels, scores)
+    i = int(np.argmax(tpr >= target))
+    if tpr[i] == target:
+        return fpr[i]
+    return np.interp(target, tpr[i - 1:i + 1], fpr[i - 1:i + 1])
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_roc_metrics_equal_sklearn(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(10, 300))
+    labels = rng.random(n) < rng.uniform(0.1, 0.6)
+    labels[:2] = [True, False]
+    scores = rng.standard_normal(n) + labels * rng.uniform(0, 2)
+    if seed % 3 == 0:  # ties, as from running-max or clipped scores
+        scores = np.round(scores, 1)
+    fpr, tpr, thresholds = roc_curve(labels, scores)
+    sk_fpr, sk_tpr, sk_thresholds = sk_roc_curve(labels, scores, drop_intermediate=False)
+    np.testing.assert_allclose(fpr, sk_fpr)
+    np.testing.assert_allclose(tpr, sk_tpr)
+    np.testing.assert_allclose(thresholds[1:], sk_thresholds[1:])
+    assert auroc(labels, scores) == pytest.approx(auc(*sk_roc_curve(labels, scores)[:2]), abs=1e-12)
+    reference = sklearn_fpr_at_tpr(labels, scores)
+    assert fpr_at_tpr(labels, scores) == pytest.approx(reference, abs=1e-12)
+
+
+def test_fpr_at_tpr_interpolates_between_roc_points():
+    # 4 anomalies: TPR jumps 0.75 -> 1.0 while FPR goes 0.0 -> 0.5 across tied scores
+    labels = [1, 1, 1, 0, 1, 0, 0, 0]
+    scores = [9, 8, 7, 5, 5, 4, 3, 2]
+    assert fpr_at_tpr(labels, scores) == pytest.approx(0.8 * 0.25)
+    assert auroc([0, 1], [0.2, 0.7]) == 1.0 and auroc([1, 0], [0.2, 0.7]) == 0.0
+
+
+def test_roc_refuses_one_class_and_nan():
+    with pytest.raises(ValueError, match="at least one anomaly"):
+        auroc([1, 1], [0.1, 0.2])
+    with pytest.raises(ValueError, match="finite"):
+        auroc([1, 0], [np.nan, 0.2])
+
+
+def test_short_episode_contributes_its_final_score_at_later_milestones():
+    long = np.arange(200, dtype=float)
+    short = np.array([5.0, 6.0, 7.0])
+    table = milestone_scores([long, short])
+    np.testing.assert_array_equal(table[0], [m - 1 for m in MILESTONES])
+    np.testing.assert_array_equal(table[1], [7.0] * len(MILESTONES))
+
+
+def test_milestone_metrics_use_the_prefix_at_each_milestone():
+    # failures look normal until step 60, then rise; successes stay flat
+    normal = [np.full(200, 1.1) + 0.01 * i for i in range(10)]
+    failing = [np.r_[np.full(60, 1.0), np.full(140, 5.0)] for _ in range(5)]
+    rows = milestone_metrics(normal + failing, [0] * 10 + [1] * 5)
+    by_step = {row.milestone: row for row in rows}
+    assert by_step[20].auroc == 0.0 and by_step[200].auroc == 1.0
+    assert by_step[200].fpr_at_tpr95 == 0.0
+
+
+def test_deployed_metrics_at_thresholds():
+    thresholds = np.full(200, 2.0)
+    scores = [np.r_[np.zeros(30), np.full(10, 3.0)],  # failure stopped at step 30
+              np.r_[np.zeros(50), np.full(150, 2.5)],  # failure stopped at step 50
+              np.zeros(200),  # failure missed
+              np.full(20, 2.0),  # success at the threshold: not stopped (strictly above stops)
+              np.r_[np.zeros(5), [9.0]]]  # success wrongly stopped at step 5
+    labels = [1, 1, 1, 0, 0]
+    np.testing.assert_array_equal(stop_steps(scores, thresholds), [30, 50, -1, -1, 5])
+    metrics = deployed_metrics(scores, labels, thresholds)
+    assert metrics.tpr == pytest.approx(2 / 3)
+    assert metrics.false_stop_rate == 0.5
+    assert metrics.mean_detection_step == 40.0
+    assert (metrics.n_failures, metrics.n_successes) == (3, 2)

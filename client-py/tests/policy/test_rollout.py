@@ -1,0 +1,75 @@
+"""Rollouts in the real Feeding task: recorded steps, labels and the store round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policystop.data import EpisodeStore
+from policystop.envs import INFO_KEYS
+from policystop.policy.diffusion import DiffusionPolicy
+from policystop.policy.labels import exceeded_limits, failure_label
+from policystop.policy.rollout import make_env, rollout, run_episode
+from policystop.policy.runner import PolicyController
+from policystop.policy.train import train
+
+from .reach import reach_episodes, tiny_config
+
+FEEDING_OBS_DIM, JACO_ACTION_DIM = 25, 7
+
+
+@pytest.fixture(scope="module")
+def feeding_policy(tmp_path_factory):
+    """A briefly trained tiny policy with Feeding's shapes (its behaviour does not matter here)."""
+    out = tmp_path_factory.mktemp("feeding") / "policy.pt"
+    episodes = reach_episodes(8, seed=2, obs_dim=FEEDING_OBS_DIM, action_dim=JACO_ACTION_DIM)
+    train(episodes, tiny_config().replace(num_iters=5, eval_every=5), out, progress=False)
+    return out
+
+
+def test_run_episode_records_every_step_in_order(feeding_policy):
+    policy = DiffusionPolicy.from_checkpoint(feeding_policy)
+    env = make_env("feeding")
+    episode = run_episode(env, PolicyController(policy), seed=100_000)
+    length = episode.length
+    assert 1 <= length <= 200 and episode.action.shape == (length, JACO_ACTION_DIM)
+    assert set(episode.data) == set(INFO_KEYS)
+    assert all(len(values) == length for values in episode.data.values())
+    # state[t] is the observation before action[t]: replaying the actions reproduces the states
+    # and the info signals (the env is deterministic given the seed).
+    obs, _ = env.reset(seed=100_000)
+    np.testing.assert_array_equal(episode.state[0], obs)
+    for t in range(min(length, 30)):
+        np.testing.assert_array_equal(episode.state[t], obs)
+        obs, _, _, _, info = env.step(episode.action[t])
+        assert episode.data["force_on_human"][t] == pytest.approx(info["force_on_human"])
+        assert episode.data["ee_speed"][t] == pytest.approx(info["ee_speed"])
+    # Ends at the first success or at the step limit.
+    success = episode.data["success"]
+    assert length == 200 or (success[-1] and not success[:-1].any())
+    assert episode.meta["failure"] == failure_label(success)
+    assert episode.meta["unsafe"] == bool(exceeded_limits(episode.data))
+
+
+def test_rollout_store_round_trips_and_does_not_depend_on_worker_count(feeding_policy, tmp_path):
+    seeds = dict(episodes=2, seed_start=100_000, progress=False)
+    recorded = rollout(feeding_policy, tmp_path / "one.zarr", workers=1, **seeds)
+    rollout(feeding_policy, tmp_path / "two.zarr", workers=2, **seeds)
+    one, two = EpisodeStore(tmp_path / "one.zarr"), EpisodeStore(tmp_path / "two.zarr")
+    assert len(one) == 2
+    np.testing.assert_array_equal(one.meta("seed"), [100_000, 100_001])
+    assert one.attrs["task"] == "feeding" and one.attrs["seeds"] == {"start": 100_000, "count": 2}
+    assert set(one.meta_keys) >= {"episode_ends", "seed", "length", "success", "failure", "unsafe"}
+    assert set(one.data_keys) == {"state", "action", *INFO_KEYS}
+    for index, episode in enumerate(recorded):
+        stored = one[index]
+        np.testing.assert_array_equal(stored.state, episode.state)
+        np.testing.assert_array_equal(stored.action, episode.action)
+        for key in INFO_KEYS:
+            np.testing.assert_array_equal(stored.data[key], episode.data[key])
+        assert stored.meta == episode.meta
+        assert one.meta("length")[index] == episode.length
+    for key in one.data_keys:
+        np.testing.assert_array_equal(one.data(key), two.data(key))
+    for key in one.meta_keys:
+        np.testing.assert_array_equal(one.meta(key), two.meta(key))

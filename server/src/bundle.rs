@@ -1,0 +1,233 @@
+//! Detector bundles (docs/bundle-format.md): a manifest and a TorchScript module, verified by
+//! hash and a warm-up inference before they serve.
+
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::BundleError;
+use crate::inference::{self, ScoringModule};
+
+pub const SCHEMA_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Aggregation {
+    Instantaneous,
+    RunningMax,
+}
+
+impl Aggregation {
+    /// Folds a new raw prefix score into the running aggregate.
+    pub fn fold(self, previous: Option<f32>, raw: f32) -> f32 {
+        match (self, previous) {
+            (Aggregation::RunningMax, Some(prev)) => prev.max(raw),
+            _ => raw,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Calibration {
+    pub method: String,
+    pub alpha: f64,
+    pub n_episodes: u32,
+    pub source: String,
+    pub thresholds: Vec<f32>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub schema_version: u32,
+    pub kind: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub max_horizon: usize,
+    pub aggregation: Aggregation,
+    pub module_file: String,
+    pub module_sha256: String,
+    pub torch_version: String,
+    pub calibration: Option<Calibration>,
+}
+
+impl Manifest {
+    pub fn parse(text: &str, path: &Path) -> Result<Self, BundleError> {
+        let manifest: Manifest = serde_json::from_str(text)
+            .map_err(|source| BundleError::ManifestSyntax { path: path.to_owned(), source })?;
+        manifest.validate()?;
+        Ok(manifest)
+    }
+
+    fn validate(&self) -> Result<(), BundleError> {
+        let invalid = |m: String| Err(BundleError::ManifestInvalid(m));
+        if self.schema_version != SCHEMA_VERSION {
+            return Err(BundleError::UnsupportedSchema {
+                found: self.schema_version,
+                supported: SCHEMA_VERSION,
+            });
+        }
+        if self.obs_dim == 0 || self.act_dim == 0 || self.max_horizon == 0 {
+            return invalid("obs_dim, act_dim and max_horizon must be >= 1".into());
+        }
+        // The module must sit inside the bundle directory: no paths, no parent references.
+        if self.module_file.is_empty()
+            || self.module_file.contains(['/', '\\'])
+            || self.module_file.starts_with('.')
+        {
+            return invalid(format!("module_file `{}` must be a plain file name", self.module_file));
+        }
+        if self.module_sha256.len() != 64 || !self.module_sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return invalid("module_sha256 must be 64 hex digits".into());
+        }
+        if let Some(cal) = &self.calibration {
+            if cal.thresholds.len() != self.max_horizon {
+                return invalid(format!(
+                    "{} thresholds for a horizon of {} steps",
+                    cal.thresholds.len(),
+                    self.max_horizon
+                ));
+            }
+            if !cal.thresholds.iter().all(|t| t.is_finite()) {
+                return invalid("thresholds must be finite".into());
+            }
+            if !(cal.alpha > 0.0 && cal.alpha < 1.0) {
+                return invalid(format!("alpha {} outside (0, 1)", cal.alpha));
+            }
+        }
+        Ok(())
+    }
+
+    /// The threshold in force at step `index`, if calibrated.
+    pub fn threshold(&self, index: usize) -> Option<f32> {
+        self.calibration.as_ref().and_then(|c| c.thresholds.get(index).copied())
+    }
+}
+
+/// A loaded, verified and warmed-up detector.
+pub struct Detector {
+    pub name: String,
+    pub manifest: Manifest,
+    pub module: ScoringModule,
+}
+
+/// What start-up made of one bundle directory.
+pub enum LoadOutcome {
+    Loaded(Arc<Detector>),
+    Refused { name: String, path: PathBuf, error: BundleError },
+}
+
+/// Loads every bundle directory under `models_dir`, in name order. A bad bundle is refused with
+/// its reason and never stops the others from loading.
+pub fn load_models_dir(models_dir: &Path) -> Result<Vec<LoadOutcome>, BundleError> {
+    let entries = std::fs::read_dir(models_dir)
+        .map_err(|source| BundleError::Io { path: models_dir.to_owned(), source })?;
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && !is_hidden(p))
+        .collect();
+    dirs.sort();
+    Ok(dirs
+        .into_iter()
+        .map(|path| {
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            match load_bundle(&name, &path) {
+                Ok(detector) => LoadOutcome::Loaded(Arc::new(detector)),
+                Err(error) => LoadOutcome::Refused { name, path, error },
+            }
+        })
+        .collect())
+}
+
+fn is_hidden(path: &Path) -> bool {
+    // write_bundle stages bundles in hidden sibling directories before renaming them.
+    path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'))
+}
+
+/// Reads, verifies and warms up one bundle. The module is loaded from the very bytes that were
+/// hashed, so the file cannot change between check and load.
+pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
+    let manifest_path = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&manifest_path)
+        .map_err(|source| BundleError::Io { path: manifest_path.clone(), source })?;
+    let manifest = Manifest::parse(&text, &manifest_path)?;
+
+    let module_path = dir.join(&manifest.module_file);
+    let bytes = std::fs::read(&module_path)
+        .map_err(|source| BundleError::Io { path: module_path.clone(), source })?;
+    let actual = hex::encode(Sha256::digest(&bytes));
+    if !actual.eq_ignore_ascii_case(&manifest.module_sha256) {
+        return Err(BundleError::HashMismatch { expected: manifest.module_sha256.clone(), actual });
+    }
+    let module = tch::CModule::load_data(&mut Cursor::new(bytes)).map_err(BundleError::Load)?;
+    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_dim);
+    inference::warm_up(&module, manifest.max_horizon)?;
+    Ok(Detector { name: name.to_owned(), manifest, module })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest_json(extra: &str) -> String {
+        format!(
+            r#"{{"schema_version": 1, "kind": "k", "obs_dim": 3, "act_dim": 2, "max_horizon": 4,
+               "aggregation": "running_max", "module_file": "module.pt",
+               "module_sha256": "{}", "torch_version": "2.13.0", "training": {{"seed": 1}}{extra}}}"#,
+            "a".repeat(64)
+        )
+    }
+
+    #[test]
+    fn parses_uncalibrated_manifest_and_ignores_training() {
+        let m = Manifest::parse(&manifest_json(r#", "calibration": null"#), Path::new("m")).unwrap();
+        assert_eq!(m.aggregation, Aggregation::RunningMax);
+        assert!(m.calibration.is_none());
+        assert_eq!(m.threshold(0), None);
+    }
+
+    #[test]
+    fn thresholds_must_cover_the_horizon() {
+        let cal = r#", "calibration": {"method": "functional_conformal", "alpha": 0.1,
+                     "n_episodes": 20, "source": "demonstrations", "thresholds": [1, 2, 3]}"#;
+        let err = Manifest::parse(&manifest_json(cal), Path::new("m")).unwrap_err();
+        assert!(err.to_string().contains("3 thresholds for a horizon of 4"), "{err}");
+    }
+
+    #[test]
+    fn calibrated_threshold_by_step() {
+        let cal = r#", "calibration": {"method": "functional_conformal", "alpha": 0.1,
+                     "n_episodes": 20, "source": "rollouts", "thresholds": [1, 2, 3, 4]}"#;
+        let m = Manifest::parse(&manifest_json(cal), Path::new("m")).unwrap();
+        assert_eq!(m.threshold(2), Some(3.0));
+        assert_eq!(m.threshold(4), None);
+    }
+
+    #[test]
+    fn refuses_unknown_schema_and_escaping_module_path() {
+        let text = manifest_json("").replace(r#""schema_version": 1"#, r#""schema_version": 7"#);
+        assert!(matches!(
+            Manifest::parse(&text, Path::new("m")),
+            Err(BundleError::UnsupportedSchema { found: 7, .. })
+        ));
+        let text = manifest_json("").replace(r#""module.pt""#, r#""../../etc/passwd""#);
+        assert!(matches!(Manifest::parse(&text, Path::new("m")), Err(BundleError::ManifestInvalid(_))));
+    }
+
+    #[test]
+    fn malformed_json_names_the_file() {
+        let err = Manifest::parse("{not json", Path::new("/models/x/manifest.json")).unwrap_err();
+        assert!(err.to_string().contains("/models/x/manifest.json"), "{err}");
+    }
+
+    #[test]
+    fn running_max_folds_and_instantaneous_replaces() {
+        assert_eq!(Aggregation::RunningMax.fold(Some(3.0), 1.0), 3.0);
+        assert_eq!(Aggregation::RunningMax.fold(None, 1.0), 1.0);
+        assert_eq!(Aggregation::Instantaneous.fold(Some(3.0), 1.0), 1.0);
+    }
+}

@@ -1,0 +1,22 @@
+//! policystop-server: a runtime safety monitor that scores robot episodes step by step with
+//! TorchScript detector bundles and decides when the policy must stop.
+
+pub mod bundle;
+pub mod config;
+pub mod error;
+pub mod health;
+pub mod inference;
+pub mod metrics;
+pub mod oversize;
+pub mod server;
+pub mod service;
+pub mod session;
+
+/// Types generated from `proto/policystop/v1/policystop.proto`.
+pub mod pb {
+    tonic::include_proto!("policystop.v1");
+
+    /// Encoded descriptors of the policystop API, for server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/policystop_descriptor.bin"));
+}

@@ -1,0 +1,137 @@
+//! Wires configuration, bundles, inference, health, reflection and metrics into one tonic server
+//! with graceful shutdown.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tonic_health::ServingStatus;
+use tracing::{error, info, warn};
+
+use crate::bundle::{self, LoadOutcome};
+use crate::config::Config;
+use crate::health::Health;
+use crate::inference::InferencePool;
+use crate::pb::policy_stop_server::PolicyStopServer;
+use crate::service::{DetectorSet, PolicyStopService, ServiceState};
+use crate::session::SessionTable;
+use crate::{metrics, pb};
+
+/// Serves until `shutdown` resolves, then drains: health NOT_SERVING, open streams end after
+/// their in-flight step, and the process waits at most `shutdown_grace_ms` for connections.
+pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding {}", config.listen))?;
+    let local = listener.local_addr()?;
+    if let Some(addr) = config.metrics_addr()? {
+        metrics::install(addr).with_context(|| format!("starting the metrics endpoint on {addr}"))?;
+        info!(%addr, "metrics endpoint listening");
+    }
+
+    let (reporter, health_service) = tonic_health::server::health_reporter();
+    let health = Health::new(reporter);
+    health.set_overall(ServingStatus::NotServing).await;
+
+    let token = CancellationToken::new();
+    let state = Arc::new(ServiceState {
+        detectors: OnceLock::new(),
+        pool: InferencePool::new(config.inference.workers, config.inference.intra_op_threads),
+        sessions: SessionTable::new(config.sessions.max_sessions),
+        session_config: config.sessions.clone(),
+        shutdown: token.clone(),
+    });
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let api = PolicyStopServer::new(PolicyStopService::new(Arc::clone(&state)))
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+
+    info!(addr = %local, "gRPC listening; loading bundles");
+    tokio::spawn(load_detectors(config.models_dir.clone(), Arc::clone(&state), health.clone()));
+
+    let drain = {
+        let (health, token) = (health.clone(), token.clone());
+        async move {
+            shutdown.await;
+            info!("shutdown requested: NOT_SERVING, draining sessions");
+            health.set_all_not_serving().await;
+            token.cancel();
+        }
+    };
+    let serve = tonic::transport::Server::builder()
+        .layer(crate::oversize::OversizeStatusLayer)
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(api)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
+
+    let grace = Duration::from_millis(config.shutdown_grace_ms);
+    tokio::select! {
+        result = serve => result.context("gRPC server")?,
+        _ = async { token.cancelled().await; tokio::time::sleep(grace).await } => {
+            warn!(grace_ms = config.shutdown_grace_ms, "connections still open after the grace period; closing");
+        }
+    }
+    info!("stopped");
+    Ok(())
+}
+
+async fn load_detectors(models_dir: PathBuf, state: Arc<ServiceState>, health: Health) {
+    let dir = models_dir.clone();
+    let outcomes = match tokio::task::spawn_blocking(move || bundle::load_models_dir(&dir)).await {
+        Ok(Ok(outcomes)) => outcomes,
+        Ok(Err(e)) => {
+            error!(models_dir = %models_dir.display(), "cannot read the models directory: {e}");
+            Vec::new()
+        }
+        Err(e) => {
+            error!("bundle loading task failed: {e}");
+            Vec::new()
+        }
+    };
+    let mut detectors: DetectorSet = HashMap::new();
+    let mut refused = 0;
+    for outcome in outcomes {
+        match outcome {
+            LoadOutcome::Loaded(d) => {
+                let m = &d.manifest;
+                info!(detector = %d.name, kind = %m.kind, obs_dim = m.obs_dim, act_dim = m.act_dim,
+                      max_horizon = m.max_horizon, calibrated = m.calibration.is_some(),
+                      sha256 = %m.module_sha256, "bundle loaded");
+                health.set_detector_serving(&d.name).await;
+                detectors.insert(d.name.clone(), d);
+            }
+            LoadOutcome::Refused { name, path, error } => {
+                refused += 1;
+                error!(detector = %name, path = %path.display(), "bundle refused: {error}");
+            }
+        }
+    }
+    metrics::set_bundles(detectors.len(), refused);
+    let serving = !detectors.is_empty();
+    let _ = state.detectors.set(detectors);
+    if state.shutdown.is_cancelled() {
+        return;
+    }
+    if serving {
+        health.set_overall(ServingStatus::Serving).await;
+        info!("SERVING");
+    } else {
+        error!(models_dir = %models_dir.display(), "no bundle could be loaded; staying NOT_SERVING");
+    }
+}

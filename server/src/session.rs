@@ -1,0 +1,357 @@
+//! Per-episode state: the step buffer, the running aggregate and the sticky stop decision, plus
+//! the table of open sessions. Pure logic: the service feeds it steps and module scores.
+
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
+
+use crate::bundle::Detector;
+use crate::error::{InferenceError, OpenError};
+use crate::inference::Batch;
+use crate::metrics;
+use crate::pb::{Step, StepDecision, StopReason};
+
+/// Why a step was refused without touching the session.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rejection {
+    OutOfOrder { expected: u32, got: u32 },
+    HorizonExceeded { index: u32, max_steps: usize },
+    InvalidShape { field: &'static str, expected: usize, got: usize },
+    NonFinite { field: &'static str, position: usize },
+}
+
+impl Rejection {
+    pub fn reason(&self) -> StopReason {
+        match self {
+            Rejection::OutOfOrder { .. } => StopReason::StepOutOfOrder,
+            Rejection::HorizonExceeded { .. } => StopReason::HorizonExceeded,
+            Rejection::InvalidShape { .. } => StopReason::InvalidShape,
+            Rejection::NonFinite { .. } => StopReason::NonFiniteInput,
+        }
+    }
+
+    pub fn detail(&self) -> String {
+        match self {
+            Rejection::OutOfOrder { expected, got } => format!("expected step {expected}, got {got}"),
+            Rejection::HorizonExceeded { index, max_steps } => {
+                format!("step {index} is past the maximum episode length of {max_steps} steps")
+            }
+            Rejection::InvalidShape { field, expected, got } => {
+                format!("{field} has {got} values, the detector expects {expected}")
+            }
+            Rejection::NonFinite { field, position } => format!("{field}[{position}] is NaN or infinite"),
+        }
+    }
+}
+
+pub struct Session {
+    detector: Arc<Detector>,
+    max_steps: usize,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    len: usize,
+    aggregate: Option<f32>,
+    stopped: Option<(StopReason, u32)>,
+}
+
+impl Session {
+    pub fn new(detector: Arc<Detector>, max_steps: usize) -> Self {
+        let max_steps = max_steps.min(detector.manifest.max_horizon);
+        Session { detector, max_steps, obs: Vec::new(), act: Vec::new(), len: 0, aggregate: None, stopped: None }
+    }
+
+    pub fn detector(&self) -> &Arc<Detector> {
+        &self.detector
+    }
+
+    pub fn max_steps(&self) -> usize {
+        self.max_steps
+    }
+
+    pub fn expected_index(&self) -> u32 {
+        self.len as u32
+    }
+
+    /// Checks a step against the session without changing it.
+    pub fn check(&self, step: &Step) -> Result<(), Rejection> {
+        let expected = self.expected_index();
+        if step.index != expected {
+            return Err(Rejection::OutOfOrder { expected, got: step.index });
+        }
+        if self.len >= self.max_steps {
+            return Err(Rejection::HorizonExceeded { index: step.index, max_steps: self.max_steps });
+        }
+        let m = &self.detector.manifest;
+        for (field, values, expected) in
+            [("observation", &step.observation, m.obs_dim), ("action", &step.action, m.act_dim)]
+        {
+            if values.len() != expected {
+                return Err(Rejection::InvalidShape { field, expected, got: values.len() });
+            }
+            if let Some(position) = values.iter().position(|v| !v.is_finite()) {
+                return Err(Rejection::NonFinite { field, position });
+            }
+        }
+        Ok(())
+    }
+
+    /// Buffers a checked step and returns the prefix to score.
+    pub fn push(&mut self, step: &Step) -> Batch {
+        self.obs.extend_from_slice(&step.observation);
+        self.act.extend_from_slice(&step.action);
+        self.len += 1;
+        Batch::single(self.obs.clone(), self.act.clone(), self.len)
+    }
+
+    /// The answer to a rejected step: stop, with the session otherwise unchanged.
+    pub fn reject(&mut self, index: u32, rejection: &Rejection) -> StepDecision {
+        self.latch(rejection.reason(), index);
+        self.decision(index, None, false, rejection.detail())
+    }
+
+    /// The answer to an accepted step, given the module's raw score of the new prefix.
+    pub fn record(&mut self, index: u32, raw: Result<f32, InferenceError>) -> StepDecision {
+        match raw {
+            Ok(raw) if raw.is_finite() => {
+                let score = self.detector.manifest.aggregation.fold(self.aggregate, raw);
+                self.aggregate = Some(score);
+                if score > self.threshold(index) {
+                    self.latch(StopReason::ThresholdCrossed, index);
+                }
+                self.decision(index, Some(score), true, String::new())
+            }
+            Ok(raw) => {
+                self.latch(StopReason::DetectorFailure, index);
+                self.decision(index, None, true, format!("detector returned {raw}"))
+            }
+            Err(e) => {
+                self.latch(StopReason::DetectorFailure, index);
+                self.decision(index, None, true, e.to_string())
+            }
+        }
+    }
+
+    /// No threshold is in force past the episode limit: such steps are refused anyway.
+    fn threshold(&self, index: u32) -> f32 {
+        if index as usize >= self.max_steps {
+            return f32::INFINITY;
+        }
+        self.detector.manifest.threshold(index as usize).unwrap_or(f32::INFINITY)
+    }
+
+    fn latch(&mut self, reason: StopReason, index: u32) {
+        if self.stopped.is_none() {
+            self.stopped = Some((reason, index));
+            metrics::record_stop(&self.detector.name, reason);
+        }
+    }
+
+    fn decision(&self, index: u32, score: Option<f32>, accepted: bool, detail: String) -> StepDecision {
+        let (reason, stop_index) = match self.stopped {
+            Some((reason, at)) => (reason, Some(at)),
+            None => (StopReason::Unspecified, None),
+        };
+        StepDecision {
+            index,
+            score,
+            threshold: self.threshold(index),
+            stop: self.stopped.is_some(),
+            reason: reason as i32,
+            stop_index,
+            accepted,
+            detail,
+            server_latency_us: 0,
+        }
+    }
+}
+
+/// The episode ids of all open sessions, bounded in number.
+pub struct SessionTable {
+    open: Mutex<HashSet<String>>,
+    max_sessions: usize,
+}
+
+impl SessionTable {
+    pub fn new(max_sessions: usize) -> Arc<Self> {
+        Arc::new(SessionTable { open: Mutex::new(HashSet::new()), max_sessions })
+    }
+
+    /// Claims an episode id until the returned guard drops.
+    pub fn claim(self: &Arc<Self>, episode_id: &str) -> Result<SessionClaim, OpenError> {
+        let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
+        if open.contains(episode_id) {
+            return Err(OpenError::EpisodeInUse(episode_id.to_owned()));
+        }
+        if open.len() >= self.max_sessions {
+            return Err(OpenError::TableFull(open.len()));
+        }
+        open.insert(episode_id.to_owned());
+        metrics::set_open_sessions(open.len());
+        Ok(SessionClaim { table: Arc::clone(self), episode_id: episode_id.to_owned() })
+    }
+
+    pub fn len(&self) -> usize {
+        self.open.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+pub struct SessionClaim {
+    table: Arc<SessionTable>,
+    episode_id: String,
+}
+
+impl Drop for SessionClaim {
+    fn drop(&mut self) {
+        let mut open = self.table.open.lock().unwrap_or_else(|p| p.into_inner());
+        open.remove(&self.episode_id);
+        metrics::set_open_sessions(open.len());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundle::{Aggregation, Calibration, Manifest};
+    use crate::inference::ScoringModule;
+
+    /// A detector whose module is never called: sessions only read its manifest.
+    fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
+        let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
+        let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
+            .unwrap();
+        Arc::new(Detector {
+            name: "d".into(),
+            manifest: Manifest {
+                schema_version: 1,
+                kind: "test".into(),
+                obs_dim: 2,
+                act_dim: 1,
+                max_horizon: thresholds.len(),
+                aggregation,
+                module_file: "module.pt".into(),
+                module_sha256: "0".repeat(64),
+                torch_version: "2.13.0".into(),
+                calibration: Some(Calibration {
+                    method: "functional_conformal".into(),
+                    alpha: 0.1,
+                    n_episodes: 20,
+                    source: "demonstrations".into(),
+                    thresholds,
+                }),
+            },
+            module: ScoringModule::new(module, 2, 1),
+        })
+    }
+
+    fn step(index: u32, obs: Vec<f32>, act: Vec<f32>) -> Step {
+        Step { index, observation: obs, action: act }
+    }
+
+    fn ok(index: u32) -> Step {
+        step(index, vec![0.5, -0.5], vec![0.1])
+    }
+
+    fn feed(session: &mut Session, s: &Step, raw: f32) -> StepDecision {
+        session.check(s).unwrap();
+        let batch = session.push(s);
+        assert_eq!(batch.steps, s.index as usize + 1);
+        session.record(s.index, Ok(raw))
+    }
+
+    #[test]
+    fn running_max_crosses_its_step_threshold_and_stays_stopped() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![1.0, 1.0, 5.0, 5.0]), usize::MAX);
+        let d0 = feed(&mut s, &ok(0), 0.5);
+        assert!(!d0.stop && d0.accepted && d0.score == Some(0.5) && d0.threshold == 1.0);
+        let d1 = feed(&mut s, &ok(1), 2.0);
+        assert!(d1.stop);
+        assert_eq!(d1.reason, StopReason::ThresholdCrossed as i32);
+        assert_eq!(d1.stop_index, Some(1));
+        // The running max stays 2.0 < 5.0, yet the stop is sticky.
+        let d2 = feed(&mut s, &ok(2), 0.1);
+        assert_eq!(d2.score, Some(2.0));
+        assert!(d2.stop && d2.stop_index == Some(1) && d2.threshold == 5.0);
+    }
+
+    #[test]
+    fn instantaneous_score_follows_the_raw_score() {
+        let mut s = Session::new(detector(Aggregation::Instantaneous, vec![9.0; 3]), usize::MAX);
+        feed(&mut s, &ok(0), 3.0);
+        assert_eq!(feed(&mut s, &ok(1), 1.0).score, Some(1.0));
+    }
+
+    #[test]
+    fn rejected_steps_leave_the_session_unchanged_and_latch_stop() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        feed(&mut s, &ok(0), 0.5);
+        let cases = [
+            (step(1, vec![1.0], vec![0.1]), StopReason::InvalidShape),
+            (step(1, vec![1.0, 2.0], vec![0.1, 0.2]), StopReason::InvalidShape),
+            (step(1, vec![f32::NAN, 2.0], vec![0.1]), StopReason::NonFiniteInput),
+            (step(1, vec![1.0, 2.0], vec![f32::INFINITY]), StopReason::NonFiniteInput),
+            (step(0, vec![1.0, 2.0], vec![0.1]), StopReason::StepOutOfOrder),
+            (step(2, vec![1.0, 2.0], vec![0.1]), StopReason::StepOutOfOrder),
+        ];
+        for (bad, reason) in cases {
+            let rejection = s.check(&bad).unwrap_err();
+            assert_eq!(rejection.reason(), reason, "{bad:?}");
+            let d = s.reject(bad.index, &rejection);
+            assert!(d.stop && !d.accepted && d.score.is_none() && !d.detail.is_empty());
+            assert_eq!(s.expected_index(), 1);
+        }
+        // The first rejection latched the stop; the session still scores the next good step.
+        let d = feed(&mut s, &ok(1), 0.7);
+        assert!(d.accepted && d.stop);
+        assert_eq!(d.reason, StopReason::InvalidShape as i32);
+        assert_eq!(d.stop_index, Some(1));
+        assert_eq!(d.score, Some(0.7));
+    }
+
+    #[test]
+    fn steps_past_the_episode_limit_are_refused() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), 2);
+        assert_eq!(s.max_steps(), 2);
+        feed(&mut s, &ok(0), 0.1);
+        feed(&mut s, &ok(1), 0.1);
+        let rejection = s.check(&ok(2)).unwrap_err();
+        assert_eq!(rejection, Rejection::HorizonExceeded { index: 2, max_steps: 2 });
+        let d = s.reject(2, &rejection);
+        assert_eq!(d.reason, StopReason::HorizonExceeded as i32);
+        assert_eq!(d.threshold, f32::INFINITY, "no threshold past the horizon");
+    }
+
+    #[test]
+    fn the_detector_horizon_caps_the_configured_limit() {
+        let s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        assert_eq!(s.max_steps(), 4);
+    }
+
+    #[test]
+    fn detector_failures_stop_without_a_score() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        s.check(&ok(0)).unwrap();
+        s.push(&ok(0));
+        let d = s.record(0, Ok(f32::NAN));
+        assert!(d.stop && d.accepted && d.score.is_none());
+        assert_eq!(d.reason, StopReason::DetectorFailure as i32);
+        s.check(&ok(1)).unwrap();
+        s.push(&ok(1));
+        let d = s.record(1, Err(InferenceError::PoolClosed));
+        assert!(d.detail.contains("shut down"));
+    }
+
+    #[test]
+    fn the_table_bounds_sessions_and_frees_ids_on_drop() {
+        let table = SessionTable::new(2);
+        let a = table.claim("a").unwrap();
+        assert!(matches!(table.claim("a"), Err(OpenError::EpisodeInUse(_))));
+        let _b = table.claim("b").unwrap();
+        assert!(matches!(table.claim("c"), Err(OpenError::TableFull(2))));
+        drop(a);
+        assert_eq!(table.len(), 1);
+        table.claim("a").unwrap();
+    }
+}
