@@ -79,17 +79,23 @@ class ServerProcess:
     def signal(self, signum: int) -> None:
         self.process.send_signal(signum)
 
-    def process_state(self) -> str:
-        """The kernel's one-letter state of the process (R, S, T = stopped, ...)."""
-        stat = Path(f"/proc/{self.process.pid}/stat").read_text()
-        return stat[stat.rindex(")") + 2]   # the command name in parentheses may hold spaces
+    def thread_states(self) -> set[str]:
+        """The kernel's one-letter states of all the process's threads (R, S, T = stopped, ...)."""
+        states = set()
+        for stat in Path(f"/proc/{self.process.pid}/task").glob("*/stat"):
+            try:
+                text = stat.read_text()
+            except FileNotFoundError:   # the thread ended meanwhile
+                continue
+            states.add(text[text.rindex(")") + 2])   # the name in parentheses may hold spaces
+        return states
 
     def freeze(self, timeout_s: float = 5.0) -> None:
         """SIGSTOP, returning once the kernel has really stopped it (kill() only queues the
         signal: a server thread running on another core may still answer a step before)."""
         self.process.send_signal(signal.SIGSTOP)
         deadline = time.monotonic() + timeout_s
-        while self.process_state() != "T":
+        while self.thread_states() != {"T"}:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"server {self.name} did not stop within {timeout_s} s")
             time.sleep(0.001)

@@ -26,7 +26,7 @@ class PolicyConfig:
     n_action_steps: int = 8
 
     # Conditional 1-D UNet.
-    down_dims: tuple[int, ...] = (64, 128, 256)
+    down_dims: tuple[int, ...] = (32, 64, 128)
     kernel_size: int = 5
     n_groups: int = 8
     diffusion_step_embed_dim: int = 64
@@ -42,15 +42,15 @@ class PolicyConfig:
     weight_decay: float = 1e-6
     adam_betas: tuple[float, float] = (0.95, 0.999)
     warmup_iters: int = 500
-    num_iters: int = 20_000
+    num_iters: int = 6_000
     # EMA decay warm-up of diffusion_policy's EMAModel: decay = 1 - (1 + step)^-power, capped.
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
 
     # Bookkeeping.
     val_fraction: float = 0.05
-    eval_every: int = 1000
-    checkpoint_every: int = 2000
+    eval_every: int = 500
+    checkpoint_every: int = 1000
     seed: int = 0
     task: str = ""
 

@@ -173,7 +173,7 @@ def train(
     started = time.perf_counter()
     end_iteration = config.num_iters if stop_after is None else min(config.num_iters, start_iteration + stop_after)
     bar = tqdm(range(start_iteration, end_iteration), initial=start_iteration, total=config.num_iters,
-               desc="train-policy", disable=not progress, dynamic_ncols=True)
+               desc="train-policy", disable=not progress, dynamic_ncols=True, mininterval=1.0)
     for iteration in bar:
         obs, actions = train_windows.sample(config.batch_size, generator)
         loss = policy.compute_loss(obs.to(device), actions.to(device), generator)
