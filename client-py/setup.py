@@ -1,7 +1,7 @@
 """Generates the gRPC stubs from ../proto at build/install time (never hand-edited, never stale).
 
-The stubs go to src/policystop/v1/ (git-ignored). `policystop.proto_stubs_are_current()` lets the
-tests prove that the installed stubs match the .proto files they came from.
+The stubs go to src/policystop/v1/ (git-ignored), with PROTO_SHA256, the digest of the .proto files
+they came from; a test compares it with a fresh digest of proto/ so stale stubs cannot pass.
 """
 
 import hashlib

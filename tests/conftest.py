@@ -23,7 +23,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 REPO = Path(__file__).resolve().parent.parent
 TESTS_DIR = Path(__file__).resolve().parent
-# The tests import `make_bundles` and this module's constants by name, whatever pytest's import mode.
+# Tests import `make_bundles` and this module's constants by name, whatever pytest's import mode.
 sys.path[:0] = [str(TESTS_DIR / "fixtures"), str(TESTS_DIR)]
 
 import make_bundles  # noqa: E402  (needs the sys.path entry above)
@@ -37,6 +37,7 @@ SERVING_TIMEOUT_S = 60.0
 MAX_MESSAGE_BYTES = 64 * 1024
 # Generous: functional tests must not fail closed because two shared cores are busy.
 FUNCTIONAL_STEP_DEADLINE_S = 5.0
+SERVING = health_pb2.HealthCheckResponse.SERVING
 
 
 def torch_library_dir() -> str:
@@ -146,7 +147,7 @@ def start_server(models_dir: Path, log_dir: Path, name: str, *extra_args: str) -
             pytest.fail(f"server {name} exited with {process.returncode} before SERVING:\n"
                         f"{server.log()[-4000:]}", pytrace=False)
         try:
-            if health_status(server.target, "", timeout_s=1.0) == health_pb2.HealthCheckResponse.SERVING:
+            if health_status(server.target, "", timeout_s=1.0) == SERVING:
                 return server
         except grpc.RpcError:
             pass  # not listening yet, or NOT_SERVING while loading
@@ -155,11 +156,6 @@ def start_server(models_dir: Path, log_dir: Path, name: str, *extra_args: str) -
             pytest.fail(f"server {name} not SERVING after {SERVING_TIMEOUT_S} s:\n"
                         f"{server.log()[-4000:]}", pytrace=False)
         time.sleep(0.1)
-
-
-def pytest_configure(config):
-    # The fixture script uses torch.jit on purpose (the bundle format is TorchScript).
-    config.addinivalue_line("filterwarnings", r"ignore:`torch\.jit\..*` is deprecated:DeprecationWarning")
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -222,7 +222,7 @@ def test_metrics_expose_documented_names_after_traffic(server, client, fixtures,
 # ----------------------------------------------------------------------------------------------
 
 def proto_digest(root: Path) -> str:
-    """Same digest as client-py/setup.py's proto_digest (which cannot be imported: it runs setup)."""
+    """client-py/setup.py's proto_digest, repeated: importing setup.py would run setup()."""
     digest = hashlib.sha256()
     for path in sorted(root.rglob("*.proto")):
         digest.update(path.relative_to(root).as_posix().encode())

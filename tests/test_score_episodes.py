@@ -1,4 +1,4 @@
-"""ScoreEpisodes end to end: every prefix score equals Python's, stop_index is the first crossing."""
+"""ScoreEpisodes end to end: prefix scores equal Python's, stop_index is the first crossing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""StopCheck end to end: decisions, thresholds, parity with Python, stickiness, fail-closed client."""
+"""StopCheck end to end: decisions, thresholds, parity with Python, stickiness, fail-closed."""
 
 from __future__ import annotations
 
@@ -76,7 +76,8 @@ def test_running_max_planted_anomaly_matches_python(client, fixtures, episode_id
     with client.open_session(mb.RUNMAX, episode_id) as session:
         decisions = run_episode(session, obs, act)
     assert [d.stop for d in decisions] == [t >= 17 for t in range(T)]
-    assert {(d.reason, d.stop_index) for d in decisions[17:]} == {(StopReason.THRESHOLD_CROSSED, 17)}
+    assert {(d.reason, d.stop_index) for d in decisions[17:]} == {
+        (StopReason.THRESHOLD_CROSSED, 17)}
     np.testing.assert_allclose([d.score for d in decisions], expected, rtol=1e-5, atol=1e-5)
 
 

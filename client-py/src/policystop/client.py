@@ -189,7 +189,10 @@ class EpisodeScores:
 # --------------------------------------------------------------------------------------------
 
 def as_float_vector(values: Any) -> list[float]:
-    """A flat list of floats for a proto `repeated float`; NaN/Inf pass through (the server judges)."""
+    """A flat list of floats for a proto `repeated float`.
+
+    NaN/Inf pass through: judging the input is the server's job (NON_FINITE_INPUT).
+    """
     array = np.asarray(values, dtype=np.float32)
     return array.reshape(-1).tolist()
 
@@ -334,7 +337,7 @@ class _StreamEnd:
 
 
 class _StopCheckStream:
-    """One StopCheck call: a request queue feeding gRPC and a reader thread filling a response queue.
+    """One StopCheck call: a request queue feeding gRPC, a reader thread filling a response queue.
 
     Knows nothing about steps or decisions, so a reconnect can open a fresh one and replay.
     """

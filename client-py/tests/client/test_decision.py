@@ -1,4 +1,4 @@
-"""Pure client logic, no server: decision conversion, stickiness, the step ledger, episode inputs."""
+"""Pure client logic, no server: decisions, stickiness, the step ledger, episode inputs."""
 
 from __future__ import annotations
 

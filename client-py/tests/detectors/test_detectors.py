@@ -9,6 +9,7 @@ from synthetic import ACT_DIM, OBS_DIM, episodes
 from policystop.bundle import aggregate, load_bundle
 from policystop.detectors import KINDS, MAX_HORIZON, make_detector, score_episodes
 from policystop.detectors.common import pad_episodes
+from policystop.detectors.wm_mvt_flow import WMMVTFlowConfig, draw_prefix_lengths
 from policystop.metrics import auroc
 
 
@@ -123,3 +124,12 @@ def test_same_seed_trains_the_same_detector(demos):
 def test_unknown_kind_is_refused():
     with pytest.raises(ValueError, match="unknown detector kind"):
         make_detector("isolation_forest")
+
+
+def test_weighted_masking_draws_prefixes_and_weights_as_pseudocode_2():
+    config = WMMVTFlowConfig()
+    k, weight = draw_prefix_lengths(20000, config, torch.Generator().manual_seed(0))
+    assert int(k.min()) == 1 and int(k.max()) == 200  # K ~ U{K_min..K_max}
+    expected = torch.sqrt((k - 1).float() / 199).clamp_min(0.1)
+    torch.testing.assert_close(weight, expected)
+    assert float(weight[k == 1][0]) == pytest.approx(0.1) and float(weight[k == 200][0]) == 1.0

@@ -51,25 +51,24 @@ def test_run_episode_records_every_step_in_order(feeding_policy):
     assert episode.meta["unsafe"] == bool(exceeded_limits(episode.data))
 
 
-def test_rollout_store_round_trips_and_does_not_depend_on_worker_count(feeding_policy, tmp_path):
-    seeds = dict(episodes=2, seed_start=100_000, progress=False)
-    recorded = rollout(feeding_policy, tmp_path / "one.zarr", workers=1, **seeds)
-    rollout(feeding_policy, tmp_path / "two.zarr", workers=2, **seeds)
-    one, two = EpisodeStore(tmp_path / "one.zarr"), EpisodeStore(tmp_path / "two.zarr")
-    assert len(one) == 2
-    np.testing.assert_array_equal(one.meta("seed"), [100_000, 100_001])
-    assert one.attrs["task"] == "feeding" and one.attrs["seeds"] == {"start": 100_000, "count": 2}
-    assert set(one.meta_keys) >= {"episode_ends", "seed", "length", "success", "failure", "unsafe"}
-    assert set(one.data_keys) == {"state", "action", *INFO_KEYS}
+def test_rollout_store_round_trips_and_matches_in_process_episodes(feeding_policy, tmp_path):
+    recorded = rollout(feeding_policy, tmp_path / "test.zarr", workers=2, episodes=2, seed_start=100_000,
+                       progress=False)
+    store = EpisodeStore(tmp_path / "test.zarr")
+    assert len(store) == 2
+    np.testing.assert_array_equal(store.meta("seed"), [100_000, 100_001])
+    assert store.attrs["task"] == "feeding" and store.attrs["seeds"] == {"start": 100_000, "count": 2}
+    assert set(store.meta_keys) >= {"episode_ends", "seed", "length", "success", "failure", "unsafe"}
+    assert set(store.data_keys) == {"state", "action", *INFO_KEYS}
+    # Worker processes give the episodes a single process gives (seeded env and policy noise).
+    controller = PolicyController(DiffusionPolicy.from_checkpoint(feeding_policy))
+    env = make_env("feeding")
     for index, episode in enumerate(recorded):
-        stored = one[index]
-        np.testing.assert_array_equal(stored.state, episode.state)
-        np.testing.assert_array_equal(stored.action, episode.action)
-        for key in INFO_KEYS:
-            np.testing.assert_array_equal(stored.data[key], episode.data[key])
-        assert stored.meta == episode.meta
-        assert one.meta("length")[index] == episode.length
-    for key in one.data_keys:
-        np.testing.assert_array_equal(one.data(key), two.data(key))
-    for key in one.meta_keys:
-        np.testing.assert_array_equal(one.meta(key), two.meta(key))
+        stored, in_process = store[index], run_episode(env, controller, seed=100_000 + index)
+        for expected in (episode, in_process):
+            np.testing.assert_array_equal(stored.state, expected.state)
+            np.testing.assert_array_equal(stored.action, expected.action)
+            for key in INFO_KEYS:
+                np.testing.assert_array_equal(stored.data[key], expected.data[key])
+            assert stored.meta == expected.meta
+        assert store.meta("length")[index] == episode.length

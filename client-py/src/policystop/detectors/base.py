@@ -2,8 +2,8 @@
 
 A detector's trained state is one `nn.Module` that already implements the bundle's module contract
 (docs/bundle-format.md): `forward(obs, act, lengths) -> [B, T]` raw prefix scores and
-`score_last(obs, act, lengths) -> [B]`, normalisation inside. Python scoring and the exported
-TorchScript therefore run the same code.
+`score_last(obs, act, lengths) -> [B]`, with its normalisation as the submodule `scaler`.
+Python scoring and the exported TorchScript therefore run the same code.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from policystop.detectors.common import MAX_HORIZON, Trajectory, pad_episodes
 class DetectorConfig:
     """Fields every method's config has; each method adds its model and optimiser settings."""
 
-    epochs: int = 1
+    epochs: int = 1  # every method sets its own (the study's where it states one)
     epochs_scale: float = 1.0  # multiplies `epochs` (and LR milestones): the time budget knob
     horizon: int = MAX_HORIZON
 
@@ -93,7 +93,7 @@ def score_episodes(module: nn.Module | torch.jit.ScriptModule, episodes: Sequenc
         obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon)
         steps = int(lengths.max())
         raw = module(obs[:, :steps], act[:, :steps], lengths)
-        # aggregation runs over valid steps only: a ragged batch's padded tail is cut afterwards
+        # a running max is causal too, so a ragged batch's padded tail changes no valid step
         aggregated = aggregate(raw, aggregation).numpy()
         scores.extend(aggregated[i, :int(n)].astype(np.float64) for i, n in enumerate(lengths))
     return scores
