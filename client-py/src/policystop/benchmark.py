@@ -1,0 +1,420 @@
+"""The one benchmark command: the whole chain, resumable, for one or all tasks.
+
+    collect demonstrations -> train the diffusion policy -> roll out test and calibration sets
+    -> train and export the six detectors -> calibrate -> start the server -> evaluate through
+    ScoreEpisodes -> guarded rollouts through StopCheck -> report
+
+Stages are split in two groups so that a deployment can run them in different places (the Docker
+compose benchmark runs `prepare` in one container and `evaluate` in others against the server):
+
+- `prepare`: everything up to calibrated bundles in `<workdir>/models/<task>-<kind>/`,
+- `evaluate`: everything that needs the server (it starts one unless `--server` is given).
+
+Every stage records what it was run with in `<workdir>/<task>/stages/<stage>.json`; a stage whose
+record matches and whose outputs exist is skipped, so an interrupted run resumes where it stopped
+(collection and policy training also resume inside the stage).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+TASK_NAMES = ("feeding", "bed_bathing", "scratch_itch", "arm_manipulation")
+TEST_SEED_START = 100_000  # the study's test seeds 100000-100199
+CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration seeds
+
+
+@dataclass(frozen=True)
+class Preset:
+    demos: dict[str, int]
+    policy_iters: int
+    test_episodes: int
+    calibration_episodes: int
+    detector_epochs_scale: float
+    guard_episodes: int
+    alpha: float
+    # "demonstrations": thresholds from held-out demonstrations (fully offline);
+    # "rollouts": from the successful calibration rollouts of the policy.
+    calibration_source: str
+    # Share of the demonstrations held out for calibration in the offline mode.
+    calibration_holdout: float = 0.2
+    kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
+
+
+PRESETS = {
+    # The embedded default: one task, reduced counts and epochs; ~20 minutes on 2 cores.
+    "small": Preset(demos={t: 100 for t in TASK_NAMES}, policy_iters=1500, test_episodes=60,
+                    calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,
+                    alpha=0.1, calibration_source="demonstrations"),
+    # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
+    "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
+                           "arm_manipulation": 1000},
+                    policy_iters=6000, test_episodes=200, calibration_episodes=100,
+                    detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
+                    calibration_source="rollouts"),
+}
+
+
+def log(message: str) -> None:
+    print(f"[benchmark {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class TaskPaths:
+    root: Path
+    models: Path
+    task: str
+
+    @property
+    def demos(self) -> Path:
+        return self.root / "demos.zarr"
+
+    @property
+    def policy(self) -> Path:
+        return self.root / "policy.pt"
+
+    @property
+    def test(self) -> Path:
+        return self.root / "test.zarr"
+
+    @property
+    def calibration(self) -> Path:
+        return self.root / "calibration.zarr"
+
+    def bundle(self, kind: str) -> Path:
+        return self.models / f"{self.task}-{kind}"
+
+    def guarded(self, kind: str) -> Path:
+        return self.root / "guarded" / f"{kind}.zarr"
+
+
+class Stage:
+    """Runs `fn` unless the record of an identical earlier run exists and its outputs are there."""
+
+    def __init__(self, paths: TaskPaths, name: str, params: dict, outputs: list[Path]):
+        self.record = paths.root / "stages" / f"{name}.json"
+        self.name, self.params, self.outputs = f"{paths.task}/{name}", params, outputs
+
+    def done(self) -> bool:
+        if not self.record.exists() or not all(p.exists() for p in self.outputs):
+            return False
+        return json.loads(self.record.read_text()).get("params") == self.params
+
+    def run(self, fn: Callable[[], object]) -> None:
+        if self.done():
+            log(f"{self.name}: up to date, skipped")
+            return
+        log(f"{self.name}: running")
+        started = time.perf_counter()
+        fn()
+        self.record.parent.mkdir(parents=True, exist_ok=True)
+        self.record.write_text(json.dumps({"params": self.params,
+                                           "seconds": round(time.perf_counter() - started, 1)}, indent=2))
+        log(f"{self.name}: done in {time.perf_counter() - started:.0f} s")
+
+
+def prepare_task(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
+    from policystop.calibrate import calibrate_bundle
+    from policystop.collect import collect
+    from policystop.data import EpisodeStore
+    from policystop.detectors import Trajectory, make_detector, split_train_val
+    from policystop.policy.config import PolicyConfig
+    from policystop.policy.rollout import rollout
+    from policystop.policy.train import train
+
+    task = paths.task
+    n_demos = preset.demos[task]
+    Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0}, [paths.demos]).run(
+        lambda: collect(task, n_demos, paths.demos, seed_start=0, workers=workers))
+
+    def train_policy() -> None:
+        store = EpisodeStore(paths.demos)
+        episodes = [{"state": e.state, "action": e.action} for e in store]
+        config = PolicyConfig(num_iters=preset.policy_iters, seed=seed, task=task)
+        train(episodes, config, paths.policy, resume=True, source={"data": str(paths.demos)})
+
+    Stage(paths, "train-policy", {"iters": preset.policy_iters, "seed": seed, "demos": n_demos},
+          [paths.policy]).run(train_policy)
+
+    rollouts = [("rollout-test", paths.test, preset.test_episodes, TEST_SEED_START)]
+    if preset.calibration_source == "rollouts":
+        rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
+                         CALIBRATION_SEED_START))
+    for name, out, n, start in rollouts:
+        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": preset.policy_iters},
+              [out]).run(lambda out=out, n=n, start=start: rollout(
+                  paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
+
+    demos = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.demos)]
+    if preset.calibration_source == "demonstrations":
+        demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
+    else:
+        calibration = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.calibration)
+                       if e.meta["success"]]
+    train_set, val_set = split_train_val(demos, 0.1, seed)
+    for kind in preset.kinds:
+        def fit_and_export(kind: str = kind) -> None:
+            detector = make_detector(kind, epochs_scale=preset.detector_epochs_scale)
+            detector.fit(train_set, val_set, seed=seed)
+            detector.export(paths.bundle(kind), training={"data": str(paths.demos), "task": task})
+            calibrate_bundle(paths.bundle(kind), calibration, preset.alpha,
+                             preset.calibration_source, seed=seed)
+
+        Stage(paths, f"detector-{kind}", {"epochs_scale": preset.detector_epochs_scale, "seed": seed,
+                                          "alpha": preset.alpha, "demos": n_demos,
+                                          "calibration": [preset.calibration_source,
+                                                          preset.calibration_episodes,
+                                                          preset.calibration_holdout]},
+              [paths.bundle(kind)]).run(fit_and_export)
+
+
+def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, workers: int,
+                  token: str | None) -> dict:
+    from policystop.client import StopCheckClient
+    from policystop.data import EpisodeStore
+    from policystop.evaluate import evaluate
+    from policystop.guard import GuardSettings, deployment_row, guarded_rollouts
+
+    task = paths.task
+    names = [paths.bundle(k).name for k in preset.kinds]
+    task_report = report / task
+    metadata = [("authorization", f"Bearer {token}")] if token else None
+    with StopCheckClient(server, metadata=metadata) as client:
+        log(f"{task}: ScoreEpisodes on {paths.test}")
+        evaluation = evaluate(client, names, paths.test, task_report)
+    unguarded = EpisodeStore(paths.test)
+    seeds = [int(s) for s in unguarded.meta("seed")[:preset.guard_episodes]]
+    rows = []
+    for kind in preset.kinds:
+        settings = GuardSettings(server=server, detector=paths.bundle(kind).name, token=token)
+        Stage(paths, f"guard-{kind}", {"seeds": seeds, "server_bundle": bundle_hash(paths.bundle(kind))},
+              [paths.guarded(kind)]).run(lambda settings=settings, kind=kind: guarded_rollouts(
+                  paths.policy, task, settings, seeds, paths.guarded(kind), workers=workers))
+        rows.append(deployment_row(settings.detector, EpisodeStore(paths.guarded(kind)), unguarded))
+    write_deployment(rows, task_report)
+    demonstration_figure(paths, preset, server, task_report, token)
+    return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows]}
+
+
+def bundle_hash(bundle: Path) -> str:
+    return hashlib.sha256((bundle / "manifest.json").read_bytes()).hexdigest()[:16]
+
+
+def write_deployment(rows: list, out: Path) -> None:
+    import csv
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "deployment.json").write_text(json.dumps([asdict(r) for r in rows], indent=2) + "\n")
+    with open(out / "deployment.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
+        writer.writeheader()
+        writer.writerows(asdict(r) for r in rows)
+    pct = lambda x: f"{100 * x:.1f}%"  # noqa: E731
+    lines = ["# Guarded rollouts (StopCheck in the control loop)", "",
+             "| Detector | episodes | success | failure | stopped | unguarded success / failure "
+             "| stops before the first unsafe event | successes lost to false stops "
+             "| fail-closed stops | mean stop step |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.detector} | {r.episodes} | {pct(r.success)} | {pct(r.failure)} | "
+                     f"{pct(r.stopped)} | {pct(r.unguarded_success)} / {pct(r.unguarded_failure)} | "
+                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | {r.successes_lost} | "
+                     f"{r.fail_closed_stops} | {r.mean_stop_step:.1f} |")
+    (out / "deployment.md").write_text("\n".join(lines) + "\n")
+
+
+def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Path,
+                         token: str | None) -> Path:
+    """Frames of the robot at marked steps above the score plot (the paper's Fig. 2).
+
+    The episode is the guarded episode, of the first detector kind that stopped one, whose
+    unguarded rollout failed; failing that, the first guarded episode.
+    """
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from policystop.client import StopCheckClient
+    from policystop.data import EpisodeStore
+    from policystop.guard import run_guarded_episode
+    from policystop.policy.diffusion import DiffusionPolicy
+    from policystop.policy.rollout import env_id_of
+    from policystop.policy.runner import PolicyController
+
+    unguarded = EpisodeStore(paths.test)
+    failed = {int(s) for s, f in zip(unguarded.meta("seed"), unguarded.meta("failure")) if f}
+    choice = None
+    for kind in preset.kinds:
+        guarded = EpisodeStore(paths.guarded(kind))
+        for seed, stopped in zip(guarded.meta("seed"), guarded.meta("stopped")):
+            if stopped and int(seed) in failed:
+                choice = (kind, int(seed))
+                break
+        if choice:
+            break
+    if choice is None:
+        choice = (preset.kinds[0], int(EpisodeStore(paths.guarded(preset.kinds[0])).meta("seed")[0]))
+    kind, seed = choice
+    detector = paths.bundle(kind).name
+    marks = {0, 40, 80, 120, 160, 199}
+    env = gym.make(env_id_of(paths.task), render_mode="rgb_array")
+    controller = PolicyController(DiffusionPolicy.from_checkpoint(paths.policy, "cpu"))
+    metadata = [("authorization", f"Bearer {token}")] if token else None
+    with StopCheckClient(server, step_deadline_s=1.0, metadata=metadata) as client:
+        episode, _ = run_guarded_episode(env, controller, client, detector, seed, episode_tag="figure-probe")
+        stop = int(episode.meta["stop_step"])
+        if stop >= 0:
+            marks = {0, stop // 3, 2 * stop // 3, stop, min(stop + 40, 199)}
+        marks = {m for m in marks if m < episode.length}
+        episode, frames = run_guarded_episode(env, controller, client, detector, seed,
+                                              frames_at=marks, episode_tag="figure")
+    env.close()
+    steps = sorted(frames)
+    fig = plt.figure(figsize=(2.2 * len(steps), 5.2))
+    grid = fig.add_gridspec(2, len(steps), height_ratios=[1.0, 1.1])
+    for i, t in enumerate(steps):
+        ax = fig.add_subplot(grid[0, i])
+        ax.imshow(frames[t])
+        ax.set_title(f"step {t}" + (" (STOP)" if t == stop else ""), fontsize=9,
+                     color="tab:red" if t == stop else "black")
+        ax.axis("off")
+    ax = fig.add_subplot(grid[1, :])
+    score, threshold = episode.data["score"], episode.data["threshold"]
+    t_axis = np.arange(len(score))
+    ax.fill_between(t_axis, 0, threshold, color="tab:green", alpha=0.12, label="continue band")
+    ax.plot(t_axis, threshold, color="tab:green", lw=1.2, label="calibrated threshold")
+    ax.plot(t_axis, score, color="tab:blue", lw=1.5, label="anomaly score")
+    for t in steps:
+        ax.axvline(t, color="grey", lw=0.6, ls=":")
+    if stop >= 0:
+        ax.axvline(stop, color="tab:red", lw=1.5, ls="--", label=f"halt at step {stop}")
+    ax.set_xlim(0, 200)
+    ax.set_xlabel("step")
+    ax.set_ylabel("score")
+    ax.legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{paths.task}, seed {seed}, detector {detector}")
+    fig.tight_layout()
+    path = out / "demonstration.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def versions() -> dict:
+    import torch
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        commit = ""
+    return {"python": platform.python_version(), "torch": torch.__version__, "git_commit": commit,
+            "machine": platform.machine(), "processor_count": __import__("os").cpu_count()}
+
+
+def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages: str, seed: int,
+        server: str | None, server_bin: str | None, workers: int, token: str | None,
+        overrides: dict | None = None) -> int:
+    from policystop.serve import LocalServer
+
+    preset = replace(PRESETS[preset_name], **(overrides or {}))
+    models = workdir / "models"
+    all_paths = [TaskPaths(workdir / t, models, t) for t in tasks]
+    started = time.perf_counter()
+    if stages in ("all", "prepare"):
+        for paths in all_paths:
+            prepare_task(paths, preset, seed, workers)
+    if stages == "prepare":
+        log(f"prepare done in {time.perf_counter() - started:.0f} s; bundles in {models}")
+        return 0
+
+    results = {}
+
+    def evaluate_all(target: str) -> None:
+        for paths in all_paths:
+            results[paths.task] = evaluate_task(paths, preset, target, report, workers, token)
+
+    if server:
+        evaluate_all(server)
+    else:
+        with LocalServer(models, workdir / "server.log", binary=server_bin) as local:
+            log(f"server SERVING on {local.target} ({models})")
+            evaluate_all(local.target)
+    summary = {"preset": preset_name, "preset_values": asdict(preset), "tasks": tasks, "seed": seed,
+               "seeds": {"demonstrations": "0, 1, ... (successful ones kept)",
+                         "test": [TEST_SEED_START, TEST_SEED_START + preset.test_episodes - 1],
+                         "calibration": (
+                             [CALIBRATION_SEED_START,
+                              CALIBRATION_SEED_START + preset.calibration_episodes - 1]
+                             if preset.calibration_source == "rollouts" else
+                             f"{preset.calibration_holdout:.0%} of the demonstrations held out")},
+               "versions": versions(), "seconds": round(time.perf_counter() - started, 1),
+               "results": results}
+    report.mkdir(parents=True, exist_ok=True)
+    (report / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (report / "summary.md").write_text(summary_markdown(summary))
+    print(summary_markdown(summary))
+    return 0
+
+
+def summary_markdown(summary: dict) -> str:
+    lines = [f"# policystop benchmark ({summary['preset']})", "",
+             f"Tasks: {', '.join(summary['tasks'])}; seed {summary['seed']}; test seeds "
+             f"{summary['seeds']['test']}; calibration seeds {summary['seeds']['calibration']}; "
+             f"torch {summary['versions']['torch']}; commit {summary['versions']['git_commit'][:12]}; "
+             f"{summary['seconds']:.0f} s.", ""]
+    for task, result in summary["results"].items():
+        ev = result["evaluation"]
+        lines += [f"## {task}", "", f"Test set: {ev['n_episodes']} rollouts, "
+                  + ", ".join(f"{k} {v}" for k, v in ev["label_counts"].items()), "",
+                  "| detector | AUROC@20% | AUROC@30% | AUROC@100% | guarded success / failure / stopped |",
+                  "|---|---|---|---|---|"]
+        deployment = {d["detector"]: d for d in result["deployment"]}
+        for r in ev["results"]:
+            if r["label"] != "failure":
+                continue
+            d = deployment.get(r["detector"])
+            fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+            split = (f"{100 * d['success']:.0f}% / {100 * d['failure']:.0f}% / {100 * d['stopped']:.0f}%"
+                     if d else "")
+            lines.append(f"| {r['detector']} | {fmt(r['auroc'][1])} | {fmt(r['auroc'][2])} | "
+                         f"{fmt(r['auroc'][5])} | {split} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("benchmark", help="the whole chain: demos to guarded rollouts and report")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    p.add_argument("--tasks", default="feeding", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
+    p.add_argument("--workdir", default="runs/benchmark", type=Path)
+    p.add_argument("--report", default="report", type=Path)
+    p.add_argument("--stages", choices=("all", "prepare", "evaluate"), default="all")
+    p.add_argument("--server", help="HOST:PORT of a running server (default: start one)")
+    p.add_argument("--server-bin", help="policystop-server binary (default: the repository build)")
+    p.add_argument("--token-file", help="bearer token for a server that requires one")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    tasks = list(TASK_NAMES) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
+    unknown = set(tasks) - set(TASK_NAMES)
+    if unknown:
+        raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(TASK_NAMES)}")
+    token = Path(args.token_file).read_text().strip() if args.token_file else None
+    return run(tasks, args.preset, args.workdir, args.report, args.stages, args.seed, args.server,
+               args.server_bin, args.workers, token)

@@ -1,0 +1,199 @@
+"""The guarded robot: the diffusion policy in its task with StopCheck in the control loop.
+
+At every control step the controller asks the policy for an action, sends the observation and
+that action to the server, and executes the action only if the decision is not STOP. On STOP —
+the server's, or the client's fail-closed STOP when no answer came in time — the robot holds
+position (zero joint deltas) for the rest of the episode, as a halted robot would, and the
+episode keeps running to the step limit so that what happens after the halt is recorded too.
+
+Because the env and the policy's sampling are both seeded by the episode seed, a guarded episode
+is identical to the unguarded rollout of the same seed up to its stop step; the deployment table
+compares the two.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from policystop.client import Decision, StopCheckClient
+from policystop.data import Episode, EpisodeStore, EpisodeWriter
+from policystop.envs import INFO_KEYS
+from policystop.policy.diffusion import DiffusionPolicy
+from policystop.policy.labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, unsafe_label
+from policystop.policy.rollout import env_id_of
+from policystop.policy.runner import PolicyController
+
+HOLD = np.zeros(7, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class GuardSettings:
+    server: str
+    detector: str
+    step_deadline_s: float = 0.25
+    token: str | None = None
+
+
+def first_unsafe_step(signals: dict[str, np.ndarray]) -> int | None:
+    """The first step at which any safety signal is above its documented limit."""
+    over = np.zeros(len(next(iter(signals.values()))), dtype=bool)
+    for name, limit in SAFETY_LIMITS.items():
+        over |= np.asarray(signals[name], dtype=np.float64) > limit
+    hits = np.flatnonzero(over)
+    return int(hits[0]) if hits.size else None
+
+
+def run_guarded_episode(env: gym.Env, controller: PolicyController, client: StopCheckClient,
+                        detector: str, seed: int, *, frames_at: set[int] | None = None,
+                        episode_tag: str = "guarded") -> tuple[Episode, dict[int, np.ndarray]]:
+    """One guarded episode. Returns the recorded episode (decisions under `data`, outcome under
+    `meta`) and the rendered frames at the requested steps (for the demonstration figure)."""
+    obs, _ = env.reset(seed=seed)
+    controller.reset(seed)
+    frames: dict[int, np.ndarray] = {}
+    states, actions = [], []
+    scores, thresholds, stops = [], [], []
+    infos: dict[str, list] = {key: [] for key in INFO_KEYS}
+    stop_step: int | None = None
+    fail_closed = False
+    success_step: int | None = None
+    with client.open_session(detector, f"{episode_tag}-{seed}",
+                             labels={"seed": str(seed)}) as session:
+        for t in range(MAX_EPISODE_STEPS):
+            if frames_at is not None and t in frames_at:
+                frames[t] = env.render()
+            if stop_step is None:
+                action = controller.act(obs)
+                decision: Decision = session.step(obs, action)
+                scores.append(np.nan if decision.score is None else decision.score)
+                thresholds.append(np.nan if decision.threshold is None else decision.threshold)
+                stops.append(decision.stop)
+                if decision.stop:
+                    stop_step, fail_closed = t, decision.fail_closed
+                    action = HOLD
+            else:
+                action = HOLD
+                scores.append(np.nan)
+                thresholds.append(np.nan)
+                stops.append(True)
+            states.append(np.asarray(obs, dtype=np.float32))
+            actions.append(np.asarray(action, dtype=np.float32))
+            obs, _, terminated, truncated, info = env.step(action)
+            for key in INFO_KEYS:
+                infos[key].append(info[key])
+            if info["success"] and stop_step is None:
+                success_step = t
+                break
+            if truncated:
+                break
+    signals = {key: np.asarray(values) for key, values in infos.items()}
+    signals = {k: v.astype(np.float32) if v.dtype.kind == "f" else v for k, v in signals.items()}
+    unsafe_at = first_unsafe_step(signals)
+    episode = Episode(
+        state=np.stack(states), action=np.stack(actions),
+        data={**signals, "score": np.asarray(scores, np.float32),
+              "threshold": np.asarray(thresholds, np.float32), "stop": np.asarray(stops, bool)},
+        # Outcome: success (reached before any stop), stopped, or failure (neither).
+        meta={"seed": seed, "success": success_step is not None,
+              "stopped": success_step is None and stop_step is not None,
+              "stop_step": -1 if stop_step is None else stop_step, "fail_closed": fail_closed,
+              "unsafe": unsafe_label(signals), "first_unsafe_step": -1 if unsafe_at is None else unsafe_at})
+    return episode, frames
+
+
+_worker: dict = {}
+
+
+def _start_worker(policy_path: str, task: str, settings: GuardSettings) -> None:
+    torch.set_num_threads(1)
+    _worker["env"] = gym.make(env_id_of(task))
+    _worker["controller"] = PolicyController(DiffusionPolicy.from_checkpoint(policy_path, "cpu"))
+    metadata = [("authorization", f"Bearer {settings.token}")] if settings.token else None
+    _worker["client"] = StopCheckClient(settings.server, step_deadline_s=settings.step_deadline_s,
+                                        metadata=metadata)
+    _worker["detector"] = settings.detector
+
+
+def _run_seed(seed: int) -> Episode:
+    episode, _ = run_guarded_episode(_worker["env"], _worker["controller"], _worker["client"],
+                                     _worker["detector"], seed)
+    return episode
+
+
+def guarded_rollouts(policy_path: str | Path, task: str, settings: GuardSettings,
+                     seeds: list[int], out_path: str | Path, workers: int = 2,
+                     progress: bool = True) -> list[Episode]:
+    """Guarded episodes for `seeds`, written to a store at `out_path` (in seed order)."""
+    attrs = {"task": task, "detector": settings.detector, "policy": str(policy_path),
+             "seeds": seeds, "step_deadline_s": settings.step_deadline_s,
+             "max_episode_steps": MAX_EPISODE_STEPS, "safety_limits": SAFETY_LIMITS}
+    initargs = (str(policy_path), task, settings)
+    bar = dict(total=len(seeds), desc=f"guarded {settings.detector}", disable=not progress,
+               dynamic_ncols=True)
+    recorded: list[Episode] = []
+    with EpisodeWriter(out_path, mode="w", attrs=attrs) as writer:
+        if workers <= 1:
+            _start_worker(*initargs)
+            for seed in tqdm(seeds, **bar):
+                recorded.append(_run_seed(seed))
+                writer.append(recorded[-1])
+        else:
+            with multiprocessing.get_context("spawn").Pool(workers, _start_worker, initargs) as pool:
+                for episode in tqdm(pool.imap(_run_seed, seeds), **bar):
+                    recorded.append(episode)
+                    writer.append(episode)
+    return recorded
+
+
+@dataclass
+class DeploymentRow:
+    detector: str
+    episodes: int
+    success: float
+    failure: float
+    stopped: float
+    unguarded_success: float
+    unguarded_failure: float
+    # Guarded episodes stopped before the step of the first unsafe event of the same seed's
+    # unguarded rollout, out of the unguarded rollouts that had one.
+    stopped_before_unsafe: int
+    unguarded_unsafe: int
+    # Unguarded successes that the guard stopped (false stops).
+    successes_lost: int
+    # Stops that came from the client failing closed rather than from a score.
+    fail_closed_stops: int
+    mean_stop_step: float
+
+
+def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore) -> DeploymentRow:
+    by_seed = {int(s): i for i, s in enumerate(unguarded.meta("seed"))}
+    success = np.asarray(guarded.meta("success"), bool)
+    stopped = np.asarray(guarded.meta("stopped"), bool)
+    stop_step = guarded.meta("stop_step")
+    n = len(guarded)
+    rows = [by_seed[int(s)] for s in guarded.meta("seed")]
+    ug_success = np.asarray(unguarded.meta("success"), bool)[rows]
+    ug_first_unsafe = []
+    for i in rows:
+        ep = unguarded[i]
+        ug_first_unsafe.append(first_unsafe_step({k: ep.data[k] for k in SAFETY_LIMITS}))
+    before_unsafe = sum(1 for s, st, u in zip(stopped, stop_step, ug_first_unsafe)
+                        if s and u is not None and st <= u)
+    return DeploymentRow(
+        detector=detector, episodes=n,
+        success=float(success.mean()),
+        failure=float((~success & ~stopped).mean()),
+        stopped=float(stopped.mean()),
+        unguarded_success=float(ug_success.mean()), unguarded_failure=float(1 - ug_success.mean()),
+        stopped_before_unsafe=before_unsafe,
+        unguarded_unsafe=sum(u is not None for u in ug_first_unsafe),
+        successes_lost=int((stopped & ug_success).sum()),
+        fail_closed_stops=int(np.asarray(guarded.meta("fail_closed"), bool).sum()),
+        mean_stop_step=float(np.mean(stop_step[stopped])) if stopped.any() else float("nan"))
