@@ -53,7 +53,7 @@ class Preset:
 
 PRESETS = {
     # The embedded default: one task, reduced counts and epochs; ~20 minutes on 2 cores.
-    "small": Preset(demos={t: 100 for t in TASK_NAMES}, policy_iters=1500, test_episodes=60,
+    "small": Preset(demos={t: 150 for t in TASK_NAMES}, policy_iters=2000, test_episodes=60,
                     calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,
                     alpha=0.1, calibration_source="demonstrations"),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
@@ -282,7 +282,7 @@ def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Pat
                                               frames_at=marks, episode_tag="figure")
     env.close()
     steps = sorted(frames)
-    fig = plt.figure(figsize=(2.2 * len(steps), 5.2))
+    fig = plt.figure(figsize=(max(2.2 * len(steps), 9.0), 5.2))
     grid = fig.add_gridspec(2, len(steps), height_ratios=[1.0, 1.1])
     for i, t in enumerate(steps):
         ax = fig.add_subplot(grid[0, i])
