@@ -53,9 +53,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def health_status(target: str, service: str = "", timeout_s: float = 2.0) -> int:
-    """The health status of `service`; raises grpc.RpcError (e.g. NOT_FOUND) as the server does."""
-    with grpc.insecure_channel(target) as channel:
+def health_status(target: str, service: str = "", timeout_s: float = 2.0,
+                  credentials: grpc.ChannelCredentials | None = None) -> int:
+    """The health status of `service`; raises grpc.RpcError (e.g. NOT_FOUND) as the server does.
+
+    `credentials` make the channel TLS (for servers started with --tls-cert)."""
+    channel = (grpc.secure_channel(target, credentials) if credentials is not None
+               else grpc.insecure_channel(target))
+    with channel:
         response = health_pb2_grpc.HealthStub(channel).Check(
             health_pb2.HealthCheckRequest(service=service), timeout=timeout_s)
     return response.status
@@ -120,12 +125,17 @@ class ServerProcess:
 _RUNNING: list[ServerProcess] = []
 
 
-def start_server(models_dir: Path, log_dir: Path, name: str, *extra_args: str) -> ServerProcess:
-    """Starts the binary and waits (bounded) until grpc health says SERVING for the server."""
+def start_server(models_dir: Path, log_dir: Path, name: str, *extra_args: str,
+                 port: int | None = None,
+                 credentials: grpc.ChannelCredentials | None = None) -> ServerProcess:
+    """Starts the binary and waits (bounded) until grpc health says SERVING for the server.
+
+    `port` reuses a given gRPC port (a restart); `credentials` are those the health probe needs
+    when the server speaks TLS."""
     if not SERVER_BIN.exists():
         pytest.fail(f"server binary {SERVER_BIN} not found: build it with cargo build --release "
                     "or set POLICYSTOP_SERVER_BIN", pytrace=False)
-    port, metrics_port = free_port(), free_port()
+    port, metrics_port = port or free_port(), free_port()
     args = [str(SERVER_BIN), "--models-dir", str(models_dir), "--listen", f"127.0.0.1:{port}",
             "--metrics-listen", f"127.0.0.1:{metrics_port}",
             "--max-message-bytes", str(MAX_MESSAGE_BYTES), *extra_args]
@@ -147,7 +157,7 @@ def start_server(models_dir: Path, log_dir: Path, name: str, *extra_args: str) -
             pytest.fail(f"server {name} exited with {process.returncode} before SERVING:\n"
                         f"{server.log()[-4000:]}", pytrace=False)
         try:
-            if health_status(server.target, "", timeout_s=1.0) == SERVING:
+            if health_status(server.target, "", timeout_s=1.0, credentials=credentials) == SERVING:
                 return server
         except grpc.RpcError:
             pass  # not listening yet, or NOT_SERVING while loading

@@ -131,16 +131,30 @@ pub fn load_models_dir(models_dir: &Path) -> Result<Vec<LoadOutcome>, BundleErro
         .filter(|p| p.is_dir() && !is_hidden(p))
         .collect();
     dirs.sort();
+    let root = models_dir
+        .canonicalize()
+        .map_err(|source| BundleError::Io { path: models_dir.to_owned(), source })?;
     Ok(dirs
         .into_iter()
         .map(|path| {
             let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
-            match load_bundle(&name, &path) {
+            match confine(&path, &root).and_then(|real| load_bundle(&name, &real)) {
                 Ok(detector) => LoadOutcome::Loaded(Arc::new(detector)),
                 Err(error) => LoadOutcome::Refused { name, path, error },
             }
         })
         .collect())
+}
+
+/// The real path of `path` if it lies inside `root` (a symlink may point elsewhere inside; one
+/// that leaves it is refused).
+fn confine(path: &Path, root: &Path) -> Result<PathBuf, BundleError> {
+    let real = path.canonicalize().map_err(|source| BundleError::Io { path: path.to_owned(), source })?;
+    if real.starts_with(root) {
+        Ok(real)
+    } else {
+        Err(BundleError::OutsideModelsDir { path: path.to_owned(), target: real, root: root.to_owned() })
+    }
 }
 
 fn is_hidden(path: &Path) -> bool {
@@ -157,6 +171,10 @@ pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
     let manifest = Manifest::parse(&text, &manifest_path)?;
 
     let module_path = dir.join(&manifest.module_file);
+    // The manifest and the module must really be files of this bundle directory.
+    let real_dir = dir.canonicalize().map_err(|source| BundleError::Io { path: dir.to_owned(), source })?;
+    confine(&manifest_path, &real_dir)?;
+    confine(&module_path, &real_dir)?;
     let bytes = std::fs::read(&module_path)
         .map_err(|source| BundleError::Io { path: module_path.clone(), source })?;
     let actual = hex::encode(Sha256::digest(&bytes));
@@ -222,6 +240,34 @@ mod tests {
     fn malformed_json_names_the_file() {
         let err = Manifest::parse("{not json", Path::new("/models/x/manifest.json")).unwrap_err();
         assert!(err.to_string().contains("/models/x/manifest.json"), "{err}");
+    }
+
+    #[test]
+    fn symlinks_leaving_the_models_dir_are_refused() {
+        let outside = tempfile::tempdir().unwrap();
+        let models = tempfile::tempdir().unwrap();
+        std::fs::create_dir(outside.path().join("elsewhere")).unwrap();
+        std::fs::write(outside.path().join("elsewhere").join(MANIFEST_FILE), manifest_json("")).unwrap();
+        std::os::unix::fs::symlink(outside.path().join("elsewhere"), models.path().join("escapee")).unwrap();
+        // A bundle whose module file is a symlink to a file outside its directory.
+        let bundle = models.path().join("sneaky");
+        std::fs::create_dir(&bundle).unwrap();
+        std::fs::write(bundle.join(MANIFEST_FILE), manifest_json(r#", "calibration": null"#)).unwrap();
+        std::fs::write(outside.path().join("secret"), b"not yours").unwrap();
+        std::os::unix::fs::symlink(outside.path().join("secret"), bundle.join("module.pt")).unwrap();
+
+        let outcomes = load_models_dir(models.path()).unwrap();
+        let refused: Vec<_> = outcomes
+            .iter()
+            .map(|o| match o {
+                LoadOutcome::Refused { name, error, .. } => (name.clone(), error.to_string()),
+                LoadOutcome::Loaded(d) => panic!("{} loaded", d.name),
+            })
+            .collect();
+        assert_eq!(refused.len(), 2);
+        for (name, error) in refused {
+            assert!(error.contains("outside"), "{name}: {error}");
+        }
     }
 
     #[test]

@@ -21,11 +21,14 @@ pub struct SessionConfig {
     pub idle_timeout_ms: u64,
     /// Caps every detector's horizon; `None` uses each detector's own `max_horizon`.
     pub max_episode_steps: Option<usize>,
+    /// Score whole-prefix detectors (no `receptive_field`) only every k-th step; the steps in
+    /// between repeat the last score against their own threshold (detection delay <= k-1 steps).
+    pub score_every: usize,
 }
 
 impl Default for SessionConfig {
     fn default() -> Self {
-        SessionConfig { max_sessions: 1024, idle_timeout_ms: 10_000, max_episode_steps: None }
+        SessionConfig { max_sessions: 1024, idle_timeout_ms: 10_000, max_episode_steps: None, score_every: 1 }
     }
 }
 
@@ -40,11 +43,98 @@ impl SessionConfig {
 pub struct InferenceConfig {
     pub workers: usize,
     pub intra_op_threads: usize,
+    /// Most StopCheck steps of one detector scored in one module call (1 disables batching).
+    pub max_batch: usize,
+    /// How long a worker waits for more steps to batch; 0 batches only what is already queued.
+    pub batch_wait_us: u64,
+    /// libtorch's profiling graph executor (re-specialises for every new prefix length).
+    pub jit_profiling: bool,
 }
 
 impl Default for InferenceConfig {
     fn default() -> Self {
-        InferenceConfig { workers: 2, intra_op_threads: 1 }
+        InferenceConfig { workers: 2, intra_op_threads: 1, max_batch: 16, batch_wait_us: 0, jit_profiling: false }
+    }
+}
+
+/// TLS on the gRPC port: `cert` + `key` (PEM) turn it on; `client_ca` requires client
+/// certificates signed by that CA (mutual TLS).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TlsConfig {
+    pub cert: Option<PathBuf>,
+    pub key: Option<PathBuf>,
+    pub client_ca: Option<PathBuf>,
+}
+
+impl TlsConfig {
+    pub fn enabled(&self) -> bool {
+        self.cert.is_some()
+    }
+}
+
+/// Bearer-token authentication: with `token_file` set, every RPC except health needs
+/// `authorization: Bearer <token>`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    pub token_file: Option<PathBuf>,
+}
+
+/// Transport limits against clients that hold resources (docs/server.md, SECURITY.md).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS: streams one connection may have open at once.
+    pub max_concurrent_streams: u32,
+    /// Streams a client may reset before their accept before the connection is closed with GOAWAY
+    /// (the HTTP/2 "rapid reset" attack, CVE-2023-44487).
+    pub max_pending_accept_reset_streams: usize,
+    /// Largest header block a request may send.
+    pub max_header_list_bytes: u32,
+    /// The server pings every connection this often (0 disables) ...
+    pub http2_keepalive_interval_ms: u64,
+    /// ... and closes it when a ping is not answered within this time.
+    pub http2_keepalive_timeout_ms: u64,
+    /// TCP keepalive on accepted sockets (0 disables).
+    pub tcp_keepalive_ms: u64,
+    /// A TLS handshake not finished within this time drops the connection.
+    pub tls_handshake_timeout_ms: u64,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig {
+            max_concurrent_streams: 256,
+            max_pending_accept_reset_streams: 20,
+            max_header_list_bytes: 16 * 1024,
+            http2_keepalive_interval_ms: 30_000,
+            http2_keepalive_timeout_ms: 10_000,
+            tcp_keepalive_ms: 60_000,
+            tls_handshake_timeout_ms: 10_000,
+        }
+    }
+}
+
+fn millis(ms: u64) -> Option<Duration> {
+    (ms > 0).then(|| Duration::from_millis(ms))
+}
+
+impl LimitsConfig {
+    pub fn http2_keepalive_interval(&self) -> Option<Duration> {
+        millis(self.http2_keepalive_interval_ms)
+    }
+
+    pub fn http2_keepalive_timeout(&self) -> Option<Duration> {
+        millis(self.http2_keepalive_timeout_ms)
+    }
+
+    pub fn tcp_keepalive(&self) -> Option<Duration> {
+        millis(self.tcp_keepalive_ms)
+    }
+
+    pub fn tls_handshake_timeout(&self) -> Duration {
+        Duration::from_millis(self.tls_handshake_timeout_ms)
     }
 }
 
@@ -60,6 +150,9 @@ pub struct Config {
     pub shutdown_grace_ms: u64,
     pub sessions: SessionConfig,
     pub inference: InferenceConfig,
+    pub tls: TlsConfig,
+    pub auth: AuthConfig,
+    pub limits: LimitsConfig,
 }
 
 impl Default for Config {
@@ -73,6 +166,9 @@ impl Default for Config {
             shutdown_grace_ms: 5_000,
             sessions: SessionConfig::default(),
             inference: InferenceConfig::default(),
+            tls: TlsConfig::default(),
+            auth: AuthConfig::default(),
+            limits: LimitsConfig::default(),
         }
     }
 }
@@ -87,6 +183,10 @@ pub enum ConfigError {
     MetricsListen(String),
     #[error("{0} must be at least 1")]
     Zero(&'static str),
+    #[error("TLS needs both tls.cert and tls.key (only {0} is set)")]
+    TlsIncomplete(&'static str),
+    #[error("tls.client_ca (mutual TLS) needs tls.cert and tls.key")]
+    ClientCaWithoutTls,
 }
 
 /// Command-line flags; each also reads its POLICYSTOP_* environment variable.
@@ -115,12 +215,44 @@ pub struct Cli {
     pub inference_workers: Option<usize>,
     #[arg(long, env = "POLICYSTOP_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<usize>,
+    /// Most StopCheck steps of one detector per module call (1 disables cross-session batching).
+    #[arg(long, env = "POLICYSTOP_MAX_BATCH")]
+    pub max_batch: Option<usize>,
+    /// Microseconds a worker waits for more steps to batch (0: only what is already queued).
+    #[arg(long, env = "POLICYSTOP_BATCH_WAIT_US")]
+    pub batch_wait_us: Option<u64>,
+    /// libtorch's profiling graph executor: true or false.
+    #[arg(long, env = "POLICYSTOP_JIT_PROFILING")]
+    pub jit_profiling: Option<bool>,
+    /// Score whole-prefix detectors only every k-th step (costs up to k-1 steps of detection delay).
+    #[arg(long, env = "POLICYSTOP_SCORE_EVERY")]
+    pub score_every: Option<usize>,
     #[arg(long, env = "POLICYSTOP_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: Option<usize>,
     #[arg(long, env = "POLICYSTOP_LOG_FORMAT", value_enum)]
     pub log_format: Option<LogFormat>,
     #[arg(long, env = "POLICYSTOP_SHUTDOWN_GRACE_MS")]
     pub shutdown_grace_ms: Option<u64>,
+    /// Server certificate chain (PEM); with --tls-key turns TLS on.
+    #[arg(long, env = "POLICYSTOP_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Server private key (PEM).
+    #[arg(long, env = "POLICYSTOP_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate(s) (PEM) that client certificates must chain to: mutual TLS.
+    #[arg(long, env = "POLICYSTOP_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// File holding the bearer token every RPC but health must present.
+    #[arg(long, env = "POLICYSTOP_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    #[arg(long, env = "POLICYSTOP_MAX_CONCURRENT_STREAMS")]
+    pub max_concurrent_streams: Option<u32>,
+    #[arg(long, env = "POLICYSTOP_MAX_PENDING_ACCEPT_RESET_STREAMS")]
+    pub max_pending_accept_reset_streams: Option<usize>,
+    #[arg(long, env = "POLICYSTOP_HTTP2_KEEPALIVE_INTERVAL_MS")]
+    pub http2_keepalive_interval_ms: Option<u64>,
+    #[arg(long, env = "POLICYSTOP_HTTP2_KEEPALIVE_TIMEOUT_MS")]
+    pub http2_keepalive_timeout_ms: Option<u64>,
 }
 
 impl Config {
@@ -154,9 +286,21 @@ impl Config {
             max_episode_steps,
             inference_workers,
             intra_op_threads,
+            max_batch,
+            batch_wait_us,
+            jit_profiling,
+            score_every,
             max_message_bytes,
             log_format,
             shutdown_grace_ms,
+            tls_cert,
+            tls_key,
+            tls_client_ca,
+            auth_token_file,
+            max_concurrent_streams,
+            max_pending_accept_reset_streams,
+            http2_keepalive_interval_ms,
+            http2_keepalive_timeout_ms,
         } = cli;
         fn set<T>(slot: &mut T, value: Option<T>) {
             if let Some(v) = value {
@@ -173,9 +317,27 @@ impl Config {
         }
         set(&mut self.inference.workers, inference_workers);
         set(&mut self.inference.intra_op_threads, intra_op_threads);
+        set(&mut self.inference.max_batch, max_batch);
+        set(&mut self.inference.batch_wait_us, batch_wait_us);
+        set(&mut self.inference.jit_profiling, jit_profiling);
+        set(&mut self.sessions.score_every, score_every);
         set(&mut self.max_message_bytes, max_message_bytes);
         set(&mut self.log_format, log_format);
         set(&mut self.shutdown_grace_ms, shutdown_grace_ms);
+        for (slot, value) in [
+            (&mut self.tls.cert, tls_cert),
+            (&mut self.tls.key, tls_key),
+            (&mut self.tls.client_ca, tls_client_ca),
+            (&mut self.auth.token_file, auth_token_file),
+        ] {
+            if value.is_some() {
+                *slot = value;
+            }
+        }
+        set(&mut self.limits.max_concurrent_streams, max_concurrent_streams);
+        set(&mut self.limits.max_pending_accept_reset_streams, max_pending_accept_reset_streams);
+        set(&mut self.limits.http2_keepalive_interval_ms, http2_keepalive_interval_ms);
+        set(&mut self.limits.http2_keepalive_timeout_ms, http2_keepalive_timeout_ms);
     }
 
     fn validate(&self) -> Result<(), ConfigError> {
@@ -184,6 +346,8 @@ impl Config {
             ("sessions.max_sessions", self.sessions.max_sessions),
             ("inference.workers", self.inference.workers),
             ("inference.intra_op_threads", self.inference.intra_op_threads),
+            ("inference.max_batch", self.inference.max_batch),
+            ("sessions.score_every", self.sessions.score_every),
             ("max_message_bytes", self.max_message_bytes),
             ("sessions.max_episode_steps", self.sessions.max_episode_steps.unwrap_or(1)),
         ] {
@@ -191,8 +355,21 @@ impl Config {
                 return Err(ConfigError::Zero(name));
             }
         }
-        if self.sessions.idle_timeout_ms == 0 {
-            return Err(ConfigError::Zero("sessions.idle_timeout_ms"));
+        for (name, value) in [
+            ("sessions.idle_timeout_ms", self.sessions.idle_timeout_ms),
+            ("limits.max_concurrent_streams", self.limits.max_concurrent_streams.into()),
+            ("limits.max_header_list_bytes", self.limits.max_header_list_bytes.into()),
+            ("limits.tls_handshake_timeout_ms", self.limits.tls_handshake_timeout_ms),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::Zero(name));
+            }
+        }
+        match (&self.tls.cert, &self.tls.key) {
+            (Some(_), None) => return Err(ConfigError::TlsIncomplete("tls.cert")),
+            (None, Some(_)) => return Err(ConfigError::TlsIncomplete("tls.key")),
+            (None, None) if self.tls.client_ca.is_some() => return Err(ConfigError::ClientCaWithoutTls),
+            _ => {}
         }
         Ok(())
     }
@@ -235,6 +412,42 @@ mod tests {
         let mut config = Config::default();
         config.apply(Cli { inference_workers: Some(0), ..Cli::default() });
         assert!(matches!(config.validate(), Err(ConfigError::Zero("inference.workers"))));
+    }
+
+    #[test]
+    fn tls_auth_and_limits_from_file_and_flags() {
+        let mut config = Config::from_toml(
+            "[tls]\ncert = \"c.pem\"\nkey = \"k.pem\"\n[auth]\ntoken_file = \"t\"\n\
+             [limits]\nmax_concurrent_streams = 8\nhttp2_keepalive_interval_ms = 0\n",
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap();
+        assert!(config.tls.enabled() && config.tls.client_ca.is_none());
+        assert_eq!(config.auth.token_file.as_deref(), Some(std::path::Path::new("t")));
+        assert_eq!(config.limits.http2_keepalive_interval(), None, "0 disables");
+        assert_eq!(config.limits.max_pending_accept_reset_streams, 20, "unset limits keep their defaults");
+        config.apply(Cli {
+            tls_client_ca: Some("ca.pem".into()),
+            max_concurrent_streams: Some(4),
+            ..Cli::default()
+        });
+        assert_eq!(config.limits.max_concurrent_streams, 4);
+        assert!(config.tls.client_ca.is_some());
+        config.validate().unwrap();
+        assert!(Config::from_toml("[tls]\ncertificate = \"c\"\n", std::path::Path::new("t.toml")).is_err());
+    }
+
+    #[test]
+    fn incomplete_tls_is_refused() {
+        let mut config = Config::default();
+        config.apply(Cli { tls_cert: Some("c.pem".into()), ..Cli::default() });
+        assert!(matches!(config.validate(), Err(ConfigError::TlsIncomplete("tls.cert"))));
+        let mut config = Config::default();
+        config.apply(Cli { tls_client_ca: Some("ca.pem".into()), ..Cli::default() });
+        assert!(matches!(config.validate(), Err(ConfigError::ClientCaWithoutTls)));
+        let mut config = Config::default();
+        config.apply(Cli { max_concurrent_streams: Some(0), ..Cli::default() });
+        assert!(matches!(config.validate(), Err(ConfigError::Zero("limits.max_concurrent_streams"))));
     }
 
     #[test]

@@ -7,6 +7,8 @@ use std::path::PathBuf;
 pub enum BundleError {
     #[error("cannot read {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("{path} resolves to {target}, outside {root}: bundles are read only from the models directory")]
+    OutsideModelsDir { path: PathBuf, target: PathBuf, root: PathBuf },
     #[error("malformed manifest {path}: {source}")]
     ManifestSyntax { path: PathBuf, source: serde_json::Error },
     #[error("invalid manifest: {0}")]
@@ -32,6 +34,10 @@ pub enum InferenceError {
     NonFinite { method: &'static str },
     #[error("score_last gave {last} but the last column of forward gave {forward}")]
     Inconsistent { last: f32, forward: f32 },
+    #[error("receptive_field() says {window} steps, but score_last of a {horizon}-step prefix gave {full} and of its last {window} steps {windowed}")]
+    WindowMismatch { window: usize, horizon: usize, full: f32, windowed: f32 },
+    #[error("receptive_field() returned {0}: expected an int >= 1")]
+    BadReceptiveField(String),
     #[error("module call panicked")]
     Panicked,
     #[error("inference pool is shut down")]

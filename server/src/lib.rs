@@ -1,6 +1,7 @@
 //! policystop-server: a runtime safety monitor that scores robot episodes step by step with
 //! TorchScript detector bundles and decides when the policy must stop.
 
+pub mod auth;
 pub mod bundle;
 pub mod config;
 pub mod error;
@@ -11,6 +12,7 @@ pub mod oversize;
 pub mod server;
 pub mod service;
 pub mod session;
+pub mod tls;
 
 /// Types generated from `proto/policystop/v1/policystop.proto`.
 pub mod pb {

@@ -9,11 +9,12 @@ use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tokio_util::sync::CancellationToken;
 use tonic_health::ServingStatus;
 use tracing::{error, info, warn};
 
+use crate::auth::{AuthLayer, AuthToken};
 use crate::bundle::{self, LoadOutcome};
 use crate::config::Config;
 use crate::health::Health;
@@ -26,6 +27,13 @@ use crate::{metrics, pb};
 /// Serves until `shutdown` resolves, then drains: health NOT_SERVING, open streams end after
 /// their in-flight step, and the process waits at most `shutdown_grace_ms` for connections.
 pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+    // Secrets and certificates first: a misconfigured server must not start at all.
+    let auth_token = config.auth.token_file.as_deref().map(AuthToken::from_file).transpose()?;
+    let tls = crate::tls::server_tls(&config.tls, config.limits.tls_handshake_timeout())?;
+    if !config.listen.ip().is_loopback() && (tls.is_none() || auth_token.is_none()) {
+        warn!(addr = %config.listen, tls = tls.is_some(), auth = auth_token.is_some(),
+              "listening beyond loopback without both TLS and a bearer token: see SECURITY.md");
+    }
     let listener = TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding {}", config.listen))?;
@@ -42,7 +50,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
     let token = CancellationToken::new();
     let state = Arc::new(ServiceState {
         detectors: OnceLock::new(),
-        pool: InferencePool::new(config.inference.workers, config.inference.intra_op_threads),
+        pool: InferencePool::from_config(&config.inference),
         sessions: SessionTable::new(config.sessions.max_sessions),
         session_config: config.sessions.clone(),
         shutdown: token.clone(),
@@ -72,13 +80,27 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
             token.cancel();
         }
     };
-    let serve = tonic::transport::Server::builder()
+    let limits = &config.limits;
+    let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(limits.max_concurrent_streams)
+        .http2_max_pending_accept_reset_streams(Some(limits.max_pending_accept_reset_streams))
+        .http2_max_header_list_size(limits.max_header_list_bytes)
+        .http2_keepalive_interval(limits.http2_keepalive_interval())
+        .http2_keepalive_timeout(limits.http2_keepalive_timeout());
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls).context("TLS configuration")?;
+    }
+    info!(tls = config.tls.enabled(), mutual_tls = config.tls.client_ca.is_some(), auth = auth_token.is_some(),
+          max_concurrent_streams = limits.max_concurrent_streams, "transport security");
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true)).with_keepalive(limits.tcp_keepalive());
+    let serve = builder
         .layer(crate::oversize::OversizeStatusLayer)
+        .layer(AuthLayer::new(auth_token))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
+        .serve_with_incoming_shutdown(incoming, drain);
 
     let grace = Duration::from_millis(config.shutdown_grace_ms);
     tokio::select! {
@@ -118,7 +140,9 @@ async fn load_detectors(models_dir: PathBuf, state: Arc<ServiceState>, health: H
             }
             LoadOutcome::Refused { name, path, error } => {
                 refused += 1;
-                error!(detector = %name, path = %path.display(), "bundle refused: {error}");
+                // One line per refusal, whatever libtorch's message looks like.
+                let reason = error.to_string().split_whitespace().collect::<Vec<_>>().join(" ");
+                error!(detector = %name, path = %path.display(), "bundle refused: {reason}");
             }
         }
     }

@@ -14,7 +14,7 @@ use tracing::{debug, info, warn};
 
 use crate::bundle::{Aggregation, Detector};
 use crate::config::SessionConfig;
-use crate::error::{OpenError, ScoreError};
+use crate::error::{InferenceError, OpenError, ScoreError};
 use crate::inference::{Batch, InferencePool};
 use crate::metrics;
 use crate::pb::{self, policy_stop_server::PolicyStop, stop_check_request, stop_check_response};
@@ -234,22 +234,25 @@ fn open_session(
     }
     let claim = state.sessions.claim(&open.episode_id)?;
     let max_steps = state.session_config.max_episode_steps.unwrap_or(usize::MAX);
-    Ok((Session::new(detector, max_steps), claim))
+    let session = Session::new(detector, max_steps).with_score_every(state.session_config.score_every);
+    Ok((session, claim))
 }
 
 async fn decide(state: &ServiceState, session: &mut Session, step: &pb::Step) -> pb::StepDecision {
     let started = Instant::now();
     let mut decision = match session.check(step) {
         Err(rejection) => session.reject(step.index, &rejection),
-        Ok(()) => {
-            let batch = session.push(step);
-            let raw = state
-                .pool
-                .score_last(Arc::clone(session.detector()), batch)
-                .await
-                .map(|scores| scores[0]);
-            session.record(step.index, raw)
-        }
+        Ok(()) => match session.push(step) {
+            Some(batch) => {
+                let raw = state
+                    .pool
+                    .score_last(Arc::clone(session.detector()), batch)
+                    .await
+                    .and_then(|scores| scores.first().copied().ok_or(InferenceError::PoolClosed));
+                session.record(step.index, raw)
+            }
+            None => session.record_unscored(step.index),
+        },
     };
     let elapsed = started.elapsed();
     decision.server_latency_us = (elapsed.as_micros() as u64).max(1);

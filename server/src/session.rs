@@ -46,17 +46,39 @@ impl Rejection {
 pub struct Session {
     detector: Arc<Detector>,
     max_steps: usize,
+    /// Buffered steps `first..len`, row-major: the whole prefix, or for a detector with a
+    /// receptive field W only the steps its next `score_last` can still need.
     obs: Vec<f32>,
     act: Vec<f32>,
+    first: usize,
     len: usize,
     aggregate: Option<f32>,
     stopped: Option<(StopReason, u32)>,
+    score_every: usize,
 }
 
 impl Session {
     pub fn new(detector: Arc<Detector>, max_steps: usize) -> Self {
         let max_steps = max_steps.min(detector.manifest.max_horizon);
-        Session { detector, max_steps, obs: Vec::new(), act: Vec::new(), len: 0, aggregate: None, stopped: None }
+        Session {
+            detector,
+            max_steps,
+            obs: Vec::new(),
+            act: Vec::new(),
+            first: 0,
+            len: 0,
+            aggregate: None,
+            stopped: None,
+            score_every: 1,
+        }
+    }
+
+    /// Scores a detector that needs the whole prefix only at steps 0, k, 2k, ...; the steps in
+    /// between repeat the last score (against their own threshold). Detectors with a receptive
+    /// field are cheap per step and always scored.
+    pub fn with_score_every(mut self, k: usize) -> Self {
+        self.score_every = k.max(1);
+        self
     }
 
     pub fn detector(&self) -> &Arc<Detector> {
@@ -94,12 +116,49 @@ impl Session {
         Ok(())
     }
 
-    /// Buffers a checked step and returns the prefix to score.
-    pub fn push(&mut self, step: &Step) -> Batch {
+    /// Buffers a checked step and returns what the module must score for it: the whole prefix,
+    /// or its last W steps where the module declares a receptive field W. `None`: this step is
+    /// not scored (`with_score_every`); answer it with `record_unscored`.
+    pub fn push(&mut self, step: &Step) -> Option<Batch> {
+        let (od, ad) = (self.detector.manifest.obs_dim, self.detector.manifest.act_dim);
+        let window = self.detector.module.receptive_field();
+        if let Some(w) = window {
+            // keep at most 2W rows so the buffer stays small and trimming stays rare
+            let buffered = self.len - self.first;
+            if buffered >= 2 * w {
+                let drop = buffered + 1 - w;
+                self.obs.drain(..drop * od);
+                self.act.drain(..drop * ad);
+                self.first += drop;
+            }
+        }
         self.obs.extend_from_slice(&step.observation);
         self.act.extend_from_slice(&step.action);
         self.len += 1;
-        Batch::single(self.obs.clone(), self.act.clone(), self.len)
+        let index = self.len - 1;
+        if window.is_none() && self.score_every > 1 && self.aggregate.is_some() && !index.is_multiple_of(self.score_every) {
+            return None;
+        }
+        let start = match window {
+            Some(w) => self.len.saturating_sub(w).max(self.first),
+            None => self.first,
+        };
+        let from = start - self.first;
+        Some(Batch::single(self.obs[from * od..].to_vec(), self.act[from * ad..].to_vec(), self.len - start))
+    }
+
+    /// The answer to an accepted step that was not scored: the last score, this step's threshold.
+    pub fn record_unscored(&mut self, index: u32) -> StepDecision {
+        match self.aggregate {
+            Some(score) => {
+                if score > self.threshold(index) {
+                    self.latch(StopReason::ThresholdCrossed, index);
+                }
+                self.decision(index, Some(score), true, String::new())
+            }
+            // unreachable through `push`, which scores every step until a first score exists
+            None => self.decision(index, None, true, String::new()),
+        }
     }
 
     /// The answer to a rejected step: stop, with the session otherwise unchanged.
@@ -256,7 +315,7 @@ mod tests {
 
     fn feed(session: &mut Session, s: &Step, raw: f32) -> StepDecision {
         session.check(s).unwrap();
-        let batch = session.push(s);
+        let batch = session.push(s).expect("scored");
         assert_eq!(batch.steps, s.index as usize + 1);
         session.record(s.index, Ok(raw))
     }
@@ -341,6 +400,33 @@ mod tests {
         s.push(&ok(1));
         let d = s.record(1, Err(InferenceError::PoolClosed));
         assert!(d.detail.contains("shut down"));
+    }
+
+    #[test]
+    fn whole_prefix_is_scored_and_grows_by_one_step() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        let b = s.push(&ok(0)).unwrap();
+        assert_eq!((b.steps, b.obs.len(), b.act.len()), (1, 2, 1));
+        s.record(0, Ok(1.0));
+        let b = s.push(&ok(1)).unwrap();
+        assert_eq!((b.steps, b.obs.len(), b.lengths.clone()), (2, 4, vec![2]));
+    }
+
+    #[test]
+    fn score_every_k_repeats_the_last_score_between_scored_steps() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0, 9.0, 0.5, 9.0]), usize::MAX)
+            .with_score_every(2);
+        assert!(s.push(&ok(0)).is_some(), "step 0 is always scored");
+        s.record(0, Ok(1.0));
+        assert!(s.push(&ok(1)).is_none());
+        let d = s.record_unscored(1);
+        assert_eq!((d.score, d.stop, d.accepted), (Some(1.0), false, true));
+        let b = s.push(&ok(2)).expect("step 2 is scored");
+        assert_eq!(b.steps, 3, "the scored step still sees the whole prefix");
+        let d = s.record(2, Ok(0.2));
+        assert!(d.stop, "running max 1.0 > threshold 0.5");
+        assert!(s.push(&ok(3)).is_none());
+        assert_eq!(s.record_unscored(3).stop_index, Some(2));
     }
 
     #[test]

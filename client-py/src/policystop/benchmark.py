@@ -52,6 +52,10 @@ class Preset:
 
 
 PRESETS = {
+    # A few minutes: every stage and every report file, numbers meaningless (the tests run it).
+    "smoke": Preset(demos={t: 20 for t in TASK_NAMES}, policy_iters=4, test_episodes=12,
+                    calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
+                    alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.4),
     # The embedded default: one task, reduced counts and epochs; ~20 minutes on 2 cores.
     "small": Preset(demos={t: 150 for t in TASK_NAMES}, policy_iters=2000, test_episodes=60,
                     calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,

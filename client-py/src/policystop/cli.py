@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from policystop import benchmark, evaluate
+from policystop import benchmark, evaluate, soak
 from policystop.detectors import commands as detector_commands
 from policystop.envs import commands as sim_commands
 from policystop.policy import commands as policy_commands
 
 # Each stage registers its own subcommands; each subcommand sets `func`.
-STAGES = (sim_commands, policy_commands, detector_commands, evaluate, benchmark)
+STAGES = (sim_commands, policy_commands, detector_commands, evaluate, benchmark, soak)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,6 +7,18 @@ STOP `Decision` marked `fail_closed=True`; `step` never raises. Once a session h
 later decision of that session says STOP too (the server's sticky stop, extended to the client's
 own fail-closed stops).
 
+Reconnect and replay (`open_session(..., reconnect=True)`): when the stream breaks (server
+restarted, connection lost, idle timeout), the session keeps failing closed on every step while it
+reopens a session with the same episode id on a fresh stream, replays every step the server had
+accepted, checks that the replayed decisions match the recorded ones (same detector hash, same
+indices, same scores) and then resumes. Reconnection never makes a step late: each `step` spends at
+most its own deadline on it (opening, replaying), so a long replay spans several steps; attempts
+follow an exponential backoff. After a resumption the scores are those of an uninterrupted run, but
+**the halt stays sticky**: a session that failed closed keeps answering `stop=True` (reason
+FAIL_CLOSED, `resumed=True`) until the caller explicitly calls `Session.resume()`, which clears the
+client's own fail-closed stop (never a stop the server decided). A controller that halted the robot
+must decide itself that it is safe to go on.
+
 This module deliberately does not import torch: a robot-side controller needs only grpcio and numpy.
 
 Threading: each session owns one bidirectional gRPC stream, fed from a request queue and read by one
@@ -21,6 +33,7 @@ import dataclasses
 import enum
 import itertools
 import math
+import os
 import queue
 import threading
 import time
@@ -109,6 +122,9 @@ class FailClosedCause(enum.StrEnum):
     SESSION_CLOSED = "SESSION_CLOSED"
     # The observation/action could not be turned into float vectors; nothing was sent.
     INVALID_CLIENT_INPUT = "INVALID_CLIENT_INPUT"
+    # A reconnect's replay did not reproduce the recorded decisions (another detector bundle, other
+    # scores): the session stays broken for good.
+    REPLAY_MISMATCH = "REPLAY_MISMATCH"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +152,8 @@ class Decision:
     status_code: grpc.StatusCode | None = None
     # Client-observed time from sending the step (or entering step()) to this decision.
     client_latency_s: float = 0.0
+    # A server decision on a stream that the client reopened and replayed after an outage.
+    resumed: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,21 +243,24 @@ class _Latch:
 
 
 def decision_from_proto(msg: pb.StepDecision, latch: _Latch | None,
-                        client_latency_s: float) -> Decision:
+                        client_latency_s: float, *, resumed: bool = False) -> Decision:
     """A server decision, made sticky with respect to an earlier client-side (fail-closed) stop.
 
     The server's own stops are sticky in its answers already; a fail-closed stop is one the server
-    knows nothing of, so the client reports it as the session's first stop from then on.
+    knows nothing of, so the client reports it as the session's first stop from then on. On a
+    `resumed` (reopened and replayed) stream the server knows only the replayed steps, not a stop
+    that a rejected step latched on the old stream, so there every latch of the client holds.
     """
     reason = StopReason.from_proto(msg.reason)
     stop_index = msg.stop_index if msg.HasField("stop_index") else None
     stop = msg.stop
-    if latch is not None and latch.reason == StopReason.FAIL_CLOSED:
+    if latch is not None and (resumed or latch.reason == StopReason.FAIL_CLOSED):
         stop, reason, stop_index = True, latch.reason, latch.index
     return Decision(index=msg.index, stop=stop, score=msg.score if msg.HasField("score") else None,
                     threshold=msg.threshold, reason=reason, stop_index=stop_index,
                     accepted=msg.accepted, detail=msg.detail,
-                    server_latency_us=msg.server_latency_us, client_latency_s=client_latency_s)
+                    server_latency_us=msg.server_latency_us, client_latency_s=client_latency_s,
+                    resumed=resumed)
 
 
 def fail_closed_decision(index: int, cause: FailClosedCause, detail: str, latch: _Latch | None,
@@ -277,9 +298,12 @@ class StepLedger:
         self._pending: collections.deque[_PendingStep] = collections.deque()
         # Index the server expects next: advances only on accepted steps.
         self.next_index = 0
-        # Accepted steps in order; what a reconnect would replay on a fresh stream.
+        # Accepted steps in order and their scores: what a reconnect replays and checks.
         self.accepted_steps: list[pb.Step] = []
+        self.accepted_scores: list[float | None] = []
+        # The session's first stop of any origin, and the first stop the server itself decided.
         self.latch: _Latch | None = None
+        self.server_latch: _Latch | None = None
 
     @property
     def outstanding(self) -> int:
@@ -301,14 +325,44 @@ class StepLedger:
         if msg.accepted:
             self.next_index = pending.index + 1
             self.accepted_steps.append(pending.request)
-        if msg.stop and self.latch is None:
+            self.accepted_scores.append(msg.score if msg.HasField("score") else None)
+        if msg.stop and (self.latch is None or self.server_latch is None):
             reason = StopReason.from_proto(msg.reason)
-            self.latch = _Latch(reason, msg.stop_index if msg.HasField("stop_index") else msg.index)
+            latch = _Latch(reason, msg.stop_index if msg.HasField("stop_index") else msg.index)
+            self.server_latch = self.server_latch or latch
+            self.latch = self.latch or latch
         return pending.ticket
 
     def latch_fail_closed(self, index: int) -> None:
         if self.latch is None:
             self.latch = _Latch(StopReason.FAIL_CLOSED, index)
+
+    def forget_pending(self) -> None:
+        """The stream these steps went out on is gone: they will never be answered (nor were
+        they accepted, as far as this client knows)."""
+        self._pending.clear()
+
+    def clear_fail_closed(self) -> bool:
+        """Drops a client-side fail-closed latch (the server's own stop, if any, remains)."""
+        if self.latch is None or self.latch.reason != StopReason.FAIL_CLOSED:
+            return False
+        self.latch = self.server_latch
+        return True
+
+
+def replay_matches(recorded: float | None, replayed: float | None) -> bool:
+    """Whether a replayed step's score reproduces the recorded one (same module, same prefix)."""
+    if recorded is None or replayed is None:
+        return recorded is None and replayed is None
+    return math.isclose(recorded, replayed, rel_tol=1e-5, abs_tol=1e-6)
+
+
+# Open/stream statuses after which a reconnect cannot help: the request itself is refused.
+PERMANENT_CODES = frozenset({
+    grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
+    grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.PERMISSION_DENIED,
+    grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.UNIMPLEMENTED,
+})
 
 
 def _rpc_error_code(error: grpc.RpcError) -> grpc.StatusCode:
@@ -399,6 +453,28 @@ class _StopCheckStream:
         return not self._reader.is_alive()
 
 
+def _cancel_all(streams: list[_StopCheckStream]) -> None:
+    for stream in list(streams):
+        stream.cancel()
+
+
+@dataclasses.dataclass
+class _Reopen:
+    """A reconnect in progress: the fresh stream, whether it is open, how much is replayed."""
+
+    stream: _StopCheckStream
+    progress_at: float
+    opened: bool = False
+    replayed: int = 0
+
+
+# Breaks after which reopening the session may help.
+RECONNECTABLE_CAUSES = frozenset({FailClosedCause.UNAVAILABLE, FailClosedCause.RPC_ERROR,
+                                  FailClosedCause.STREAM_ENDED})
+# First retry at once, then this initial backoff doubling up to the maximum (seconds).
+DEFAULT_RECONNECT_BACKOFF_S = (0.05, 1.0)
+
+
 # --------------------------------------------------------------------------------------------
 # Session
 # --------------------------------------------------------------------------------------------
@@ -408,11 +484,15 @@ class Session:
 
     def __init__(self, stub: pb_grpc.PolicyStopStub, detector: str, episode_id: str,
                  labels: Mapping[str, str] | None, *, step_deadline_s: float,
-                 open_deadline_s: float, metadata: Sequence[tuple[str, str]] | None):
+                 open_deadline_s: float, metadata: Sequence[tuple[str, str]] | None,
+                 reconnect: bool = False,
+                 reconnect_backoff_s: tuple[float, float] = DEFAULT_RECONNECT_BACKOFF_S):
         self.detector_name = detector
         self.episode_id = episode_id
         self.labels = dict(labels or {})
         self.step_deadline_s = step_deadline_s
+        self.open_deadline_s = open_deadline_s
+        self.reconnect_enabled = reconnect
         self._stub = stub
         self._metadata = metadata
         self._ledger = StepLedger()
@@ -420,23 +500,33 @@ class Session:
         self._closed = False
         # Why the stream broke (cause, status, detail); every later step fails closed with it.
         self._broken: tuple[FailClosedCause, grpc.StatusCode | None, str] | None = None
+        # Reconnect state: whether it can still help, the attempt in progress, the backoff.
+        self._permanent = False
+        self._reopen: _Reopen | None = None
+        self._backoff_initial_s, self._backoff_max_s = reconnect_backoff_s
+        self._backoff_s = self._backoff_initial_s
+        self._next_attempt = 0.0
+        self._resumed = False
+        self.reconnects = 0
+        self.reconnect_attempts = 0
         self.detector: DetectorInfo
         self.max_episode_steps: int
         self.idle_timeout_ms: int
         self._stream = self._open_stream(open_deadline_s)
-        # A session dropped without close() still releases its stream and threads.
-        self._finalizer = weakref.finalize(self, _StopCheckStream.cancel, self._stream)
+        # A session dropped without close() still releases its streams and threads.
+        self._streams: list[_StopCheckStream] = [self._stream]
+        self._finalizer = weakref.finalize(self, _cancel_all, self._streams)
 
-    # -- opening (and, in a later issue, reopening) ---------------------------------------------
+    # -- opening and reopening ------------------------------------------------------------------
+
+    def _open_request(self) -> pb.StopCheckRequest:
+        return pb.StopCheckRequest(open=pb.OpenSession(
+            detector=self.detector_name, episode_id=self.episode_id, labels=self.labels))
 
     def _open_stream(self, open_deadline_s: float) -> _StopCheckStream:
-        """Opens a stream and waits for `opened`; raises SessionOpenError on any failure.
-
-        A reconnect would call this again and then replay `self._ledger.accepted_steps`.
-        """
+        """Opens a stream and waits for `opened`; raises SessionOpenError on any failure."""
         stream = _StopCheckStream(self._stub, self._metadata)
-        stream.send(pb.StopCheckRequest(open=pb.OpenSession(
-            detector=self.detector_name, episode_id=self.episode_id, labels=self.labels)))
+        stream.send(self._open_request())
         response = stream.get(open_deadline_s)
         error: SessionOpenError | None = None
         if response is None:
@@ -487,6 +577,46 @@ class Session:
     def accepted_steps(self) -> int:
         return len(self._ledger.accepted_steps)
 
+    @property
+    def resumed(self) -> bool:
+        """The session has reopened and replayed its stream at least once."""
+        return self._resumed
+
+    def resume(self) -> bool:
+        """Explicitly lifts this client's own fail-closed stop; returns whether it did.
+
+        A fail-closed stop (missed deadline, outage) is sticky like any other: decisions keep
+        saying stop even once the server answers again. Only the caller can judge that it is safe
+        to go on; this is how it says so. The stream must be live again (after a reconnect); a stop
+        the server decided (threshold crossed, invalid input, ...) is never lifted, so `stopped`
+        may stay True.
+        """
+        with self._lock:
+            if self._closed or self.broken:
+                return False
+            return self._ledger.clear_fail_closed()
+
+    def reconnect(self, timeout_s: float) -> bool:
+        """Drives reconnect-and-replay for up to `timeout_s`; returns whether the stream is live.
+
+        `step` does the same on its own, within each step's deadline; this is for a controller that
+        would rather wait for the server than step while halted.
+        """
+        end = time.monotonic() + timeout_s
+        with self._lock:
+            if self._closed:
+                return False
+            self._book_stream_end()
+            while self._broken is not None:
+                if not self._can_reconnect() or time.monotonic() >= end:
+                    return False
+                wait = self._next_attempt - time.monotonic()
+                if self._reopen is None and wait > 0:
+                    time.sleep(min(wait, max(end - time.monotonic(), 0.0)))
+                    continue
+                self._reconnect_safely(min(end, time.monotonic() + self.step_deadline_s))
+            return True
+
     # -- stepping -------------------------------------------------------------------------------
 
     def step(self, observation: Any, action: Any, index: int | None = None, *,
@@ -511,9 +641,10 @@ class Session:
         at = self._ledger.next_index if index is None else index
         if self._closed:
             return fail(FailClosedCause.SESSION_CLOSED, "step after close()", at)
-        if self._broken is None and self._stream.ended.is_set():
-            # Book whatever arrived before the end, then record why the stream is gone.
-            self._await(lambda: False, deadline=time.monotonic())
+        self._book_stream_end()
+        if self._broken is not None and self._can_reconnect():
+            self._reconnect_safely(deadline)
+            at = self._ledger.next_index if index is None else index
         if self._broken is not None:
             cause, code, detail = self._broken
             return fail(cause, f"stream broken earlier: {detail}", at, code)
@@ -537,11 +668,17 @@ class Session:
         def on_decision(msg: pb.StepDecision, answered_ticket: int) -> None:
             if answered_ticket == ticket:
                 answer.append(decision_from_proto(msg, self._ledger.latch,
-                                                  time.monotonic() - started))
+                                                  time.monotonic() - started,
+                                                  resumed=self._resumed))
 
         if self._await(lambda: bool(answer), deadline, on_decision):
             return answer[0]
         return self._failure_or_deadline(fail, at, "no decision within the step deadline")
+
+    def _book_stream_end(self) -> None:
+        if self._broken is None and self._stream.ended.is_set():
+            # Book whatever arrived before the end, then record why the stream is gone.
+            self._await(lambda: False, deadline=time.monotonic())
 
     def _failure_or_deadline(self, fail, at: int, deadline_detail: str) -> Decision:
         if self._broken is not None:
@@ -584,10 +721,134 @@ class Session:
             self._break(FailClosedCause.RPC_ERROR, end.code, f"{end.code.name}: {end.details}")
 
     def _break(self, cause: FailClosedCause, code: grpc.StatusCode | None, detail: str) -> None:
-        # Hook for a later reconnect-and-replay: today a broken stream stays broken.
         if self._broken is None:
             self._broken = (cause, code, detail)
             self._stream.cancel()
+            # Steps in flight on the dead stream are never answered; a reconnect starts afresh.
+            self._ledger.forget_pending()
+            if cause not in RECONNECTABLE_CAUSES or code in PERMANENT_CODES:
+                self._permanent = True
+
+    # -- reconnect and replay -------------------------------------------------------------------
+
+    def _can_reconnect(self) -> bool:
+        return self.reconnect_enabled and not self._permanent and not self._closed
+
+    def _reconnect_safely(self, deadline: float) -> None:
+        """`_advance_reconnect`, but an unexpected error (a closed channel, ...) ends reconnecting
+        for good instead of escaping from `step`, which never raises."""
+        try:
+            self._advance_reconnect(deadline)
+        except Exception as error:  # noqa: BLE001
+            if self._reopen is not None:
+                self._reopen.stream.cancel()
+                self._reopen = None
+            self._permanent = True
+            cause, code, detail = self._broken or (FailClosedCause.UNAVAILABLE, None, "")
+            self._broken = (cause, code, f"{detail}; reconnecting failed: {error!r}")
+
+    def _advance_reconnect(self, deadline: float) -> None:
+        """Moves reconnection on (open, then replay) until it is done or `deadline` passes.
+
+        Keeps its state across calls, so a reopen that needs longer than one step deadline goes
+        on during the next step. On success the fresh stream replaces the broken one.
+        """
+        now = time.monotonic()
+        if self._reopen is None:
+            if now < self._next_attempt:
+                return
+            self.reconnect_attempts += 1
+            self._reopen = _Reopen(_StopCheckStream(self._stub, self._metadata), now)
+            self._streams.append(self._reopen.stream)
+            self._reopen.stream.send(self._open_request())
+        reopen = self._reopen
+        steps = self._ledger.accepted_steps
+        while True:
+            if time.monotonic() - reopen.progress_at > self.open_deadline_s:
+                self._reopen_failed(grpc.StatusCode.DEADLINE_EXCEEDED,
+                                    f"no progress within {self.open_deadline_s} s")
+                return
+            response = reopen.stream.get(min(deadline, reopen.progress_at + self.open_deadline_s)
+                                         - time.monotonic())
+            if response is None:
+                if time.monotonic() >= deadline:
+                    return   # go on at the next step
+                continue
+            reopen.progress_at = time.monotonic()
+            if isinstance(response, _StreamEnd):
+                code = response.code if response.code != grpc.StatusCode.OK \
+                    else grpc.StatusCode.UNKNOWN
+                self._reopen_failed(code, response.details or "stream ended")
+                return
+            kind = response.WhichOneof("kind")
+            if not reopen.opened:
+                if kind != "opened":
+                    self._reopen_failed(None, f"expected opened, got {kind}", protocol=True)
+                    return
+                info = DetectorInfo.from_proto(response.opened.detector)
+                if info.module_sha256 != self.detector.module_sha256:
+                    self._reopen_failed(None, f"the reopened detector has module sha256 "
+                                        f"{info.module_sha256}, the session began with "
+                                        f"{self.detector.module_sha256}", mismatch=True)
+                    return
+                reopen.opened = True
+                for step in steps:
+                    reopen.stream.send(pb.StopCheckRequest(step=step))
+            elif kind != "decision":
+                self._reopen_failed(None, f"unexpected {kind} during the replay", protocol=True)
+                return
+            else:
+                msg, k = response.decision, reopen.replayed
+                if k >= len(steps):
+                    self._reopen_failed(None, "more replay answers than steps", protocol=True)
+                    return
+                replayed = msg.score if msg.HasField("score") else None
+                if msg.index != steps[k].index or not msg.accepted or \
+                        not replay_matches(self._ledger.accepted_scores[k], replayed):
+                    self._reopen_failed(None, f"replayed step {steps[k].index} answered index "
+                                        f"{msg.index}, accepted={msg.accepted}, score {replayed} "
+                                        f"where {self._ledger.accepted_scores[k]} was recorded",
+                                        mismatch=True)
+                    return
+                reopen.replayed += 1
+            if reopen.opened and reopen.replayed == len(steps):
+                self._resume_on(reopen.stream)
+                return
+
+    def _resume_on(self, stream: _StopCheckStream) -> None:
+        old = self._stream
+        self._streams.remove(old)
+        old.cancel()
+        self._stream = stream
+        self._reopen = None
+        self._broken = None
+        self._resumed = True
+        self.reconnects += 1
+        self._backoff_s = self._backoff_initial_s
+        self._next_attempt = 0.0
+
+    def _reopen_failed(self, code: grpc.StatusCode | None, detail: str, *,
+                       protocol: bool = False, mismatch: bool = False) -> None:
+        reopen, self._reopen = self._reopen, None
+        if reopen is not None:
+            reopen.stream.cancel()
+            self._streams.remove(reopen.stream)
+        cause, old_code, old_detail = self._broken or (FailClosedCause.UNAVAILABLE, None,
+                                                       "stream broken")
+        old_detail = old_detail.split(" (reconnect attempt")[0]
+        what = f"{code.name}: {detail}" if code is not None else detail
+        if mismatch:
+            self._broken = (FailClosedCause.REPLAY_MISMATCH, None, f"{old_detail}; replay: {what}")
+        elif protocol:
+            self._broken = (FailClosedCause.PROTOCOL_ERROR, None, f"{old_detail}; reopen: {what}")
+        else:
+            self._broken = (cause, old_code, f"{old_detail} (reconnect attempt "
+                            f"{self.reconnect_attempts} failed: {what})")
+        if mismatch or protocol or code in PERMANENT_CODES:
+            self._permanent = True
+            return
+        self._next_attempt = time.monotonic() + self._backoff_s
+        self._backoff_s = min(self._backoff_s * 2, self._backoff_max_s)
 
     # -- closing --------------------------------------------------------------------------------
 
@@ -599,6 +860,10 @@ class Session:
         with self._lock:
             if not self._closed:
                 self._closed = True
+                if self._reopen is not None:
+                    self._reopen.stream.cancel()
+                    self._reopen.stream.join(timeout_s)
+                    self._reopen = None
                 self._stream.half_close()
                 if not self._stream.join(timeout_s):
                     self._stream.cancel()
@@ -617,29 +882,81 @@ class Session:
 # Client
 # --------------------------------------------------------------------------------------------
 
+# The channel's own reconnect backoff (gRPC's default grows to 120 s): a monitor whose server came
+# back must notice within about a second. Options passed by the caller win.
+DEFAULT_CHANNEL_OPTIONS = (
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.min_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", 1000),
+)
+
+
+def read_pem(value: bytes | str | os.PathLike | None) -> bytes | None:
+    """PEM bytes as given, or read from a path."""
+    if value is None or isinstance(value, bytes):
+        return value
+    with open(value, "rb") as f:
+        return f.read()
+
+
 class StopCheckClient:
-    """A channel to one policystop server."""
+    """A channel to one policystop server.
+
+    Security (SECURITY.md): `token` sends `authorization: Bearer <token>` with every call;
+    `root_certificates` (PEM bytes or a path; `tls=True` alone uses the system roots) makes the
+    channel TLS; `certificate_chain` + `private_key` add a client certificate for mutual TLS.
+    """
 
     def __init__(self, target: str, *, step_deadline_s: float = 0.1, open_deadline_s: float = 5.0,
                  metadata: Sequence[tuple[str, str]] | None = None,
-                 channel_options: Sequence[tuple[str, Any]] | None = None):
+                 channel_options: Sequence[tuple[str, Any]] | None = None,
+                 token: str | None = None, tls: bool = False,
+                 root_certificates: bytes | str | os.PathLike | None = None,
+                 certificate_chain: bytes | str | os.PathLike | None = None,
+                 private_key: bytes | str | os.PathLike | None = None,
+                 reconnect: bool = False,
+                 reconnect_backoff_s: tuple[float, float] = DEFAULT_RECONNECT_BACKOFF_S):
         if not (step_deadline_s > 0 and math.isfinite(step_deadline_s)):
             raise ValueError(f"step_deadline_s must be a positive number, got {step_deadline_s}")
+        if (certificate_chain is None) != (private_key is None):
+            raise ValueError("a client certificate needs both certificate_chain and private_key")
         self.target = target
         self.step_deadline_s = step_deadline_s
         self.open_deadline_s = open_deadline_s
+        self.reconnect = reconnect
+        self.reconnect_backoff_s = reconnect_backoff_s
+        metadata = list(metadata or ())
+        if token is not None:
+            metadata.append(("authorization", f"Bearer {token}"))
         self._metadata = tuple(metadata) if metadata else None
-        self._channel = grpc.insecure_channel(target, options=list(channel_options or ()))
+        given = {name for name, _ in channel_options or ()}
+        options = [*(o for o in DEFAULT_CHANNEL_OPTIONS if o[0] not in given),
+                   *(channel_options or ())]
+        if tls or root_certificates is not None or certificate_chain is not None:
+            credentials = grpc.ssl_channel_credentials(
+                root_certificates=read_pem(root_certificates),
+                private_key=read_pem(private_key), certificate_chain=read_pem(certificate_chain))
+            self._channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self._channel = grpc.insecure_channel(target, options=options)
         self._stub = pb_grpc.PolicyStopStub(self._channel)
         self._sessions: weakref.WeakSet[Session] = weakref.WeakSet()
 
     def open_session(self, detector: str, episode_id: str,
                      labels: Mapping[str, str] | None = None, *,
-                     step_deadline_s: float | None = None) -> Session:
-        """Opens a StopCheck session; raises SessionOpenError (with `.code`) if refused."""
+                     step_deadline_s: float | None = None,
+                     reconnect: bool | None = None) -> Session:
+        """Opens a StopCheck session; raises SessionOpenError (with `.code`) if refused.
+
+        `reconnect` (default: the client's) makes the session reopen and replay itself after its
+        stream breaks (see the module docstring); the halt it answered meanwhile stays sticky
+        until `Session.resume()`.
+        """
         session = Session(self._stub, detector, episode_id, labels,
                           step_deadline_s=step_deadline_s or self.step_deadline_s,
-                          open_deadline_s=self.open_deadline_s, metadata=self._metadata)
+                          open_deadline_s=self.open_deadline_s, metadata=self._metadata,
+                          reconnect=self.reconnect if reconnect is None else reconnect,
+                          reconnect_backoff_s=self.reconnect_backoff_s)
         self._sessions.add(session)
         return session
 

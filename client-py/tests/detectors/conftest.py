@@ -7,7 +7,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))  # the synthetic data helpers next to the tests
 torch.set_num_threads(1)
 
-from synthetic import episodes  # noqa: E402
+from synthetic_episodes import episodes  # noqa: E402
 
 from policystop.detectors import KINDS, make_detector  # noqa: E402
 

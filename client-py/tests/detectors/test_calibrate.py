@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from synthetic import episodes
+from synthetic_episodes import episodes
 
 from policystop.bundle import load_bundle, read_manifest
 from policystop.calibrate import (CalibrationError, calibrate_bundle, functional_conformal,

@@ -4,7 +4,7 @@ module, ignores padding, never looks at the future, and is deterministic."""
 import numpy as np
 import pytest
 import torch
-from synthetic import ACT_DIM, OBS_DIM, episodes
+from synthetic_episodes import ACT_DIM, OBS_DIM, episodes
 
 from policystop.bundle import aggregate, load_bundle
 from policystop.detectors import KINDS, MAX_HORIZON, make_detector, score_episodes
@@ -133,3 +133,20 @@ def test_weighted_masking_draws_prefixes_and_weights_as_pseudocode_2():
     expected = torch.sqrt((k - 1).float() / 199).clamp_min(0.1)
     torch.testing.assert_close(weight, expected)
     assert float(weight[k == 1][0]) == pytest.approx(0.1) and float(weight[k == 200][0]) == 1.0
+
+
+@pytest.mark.parametrize("kind", ["mlp_ensemble", "tranad"])
+def test_declared_receptive_field_holds(bundles, kind):
+    """score_last of the last W steps equals score_last of the whole prefix (streaming window)."""
+    module, _ = bundles[kind]
+    window = module.receptive_field()
+    obs, act, _ = random_batch(1, 150, seed=13)
+    for length in (1, window - 1, window, 150):
+        if length < 1:
+            continue
+        kept = min(length, window)
+        with torch.no_grad():
+            whole = module.score_last(obs[:, :length], act[:, :length], torch.tensor([length]))
+            last = module.score_last(obs[:, length - kept:length], act[:, length - kept:length],
+                                     torch.tensor([kept]))
+        torch.testing.assert_close(last, whole, rtol=1e-5, atol=1e-6)

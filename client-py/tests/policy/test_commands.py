@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from policystop.data import EpisodeWriter
 from policystop.policy.commands import register
 from policystop.policy.diffusion import DiffusionPolicy, load_checkpoint
@@ -41,4 +39,3 @@ def test_train_policy_then_benchmark(tmp_path, capsys):
     assert run_cli("policy-benchmark", "--policy", str(out), "--no-env", "--calls", "3") == 0
     printed = capsys.readouterr().out
     assert "policy call (3 DDIM steps" in printed and "policy alone over 200 steps" in printed
-    torch.set_num_threads(1)

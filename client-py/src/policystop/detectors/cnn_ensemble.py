@@ -25,9 +25,10 @@ from policystop.detectors.mlp_ensemble import EnsembleLinear
 
 @dataclasses.dataclass
 class CNNEnsembleConfig(DetectorConfig):
-    # not stated by the study; an epoch visits every prefix of every demo (~27k at 250 demos),
-    # and 8 of them take ~13 min on one CPU thread, within the 60-minute budget for all six
-    epochs: int = 8
+    # not stated by the study. An epoch visits every prefix of every demo (~27k at 250 demos,
+    # 1.5-2.5 min on one shared CPU thread); at 250 demos validation NLL was best after epoch 1
+    # of 8, so 4 keep the six detectors inside the 60-minute budget with a margin
+    epochs: int = 4
     members: int = 5
     conv_channels: int = 15
     dropout: float = 0.5

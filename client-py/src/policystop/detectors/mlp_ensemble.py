@@ -93,6 +93,11 @@ class MLPEnsembleScorer(nn.Module):
         rows = torch.arange(obs.shape[0], device=obs.device)
         return self.step_scores(obs[rows, lengths - 1], act[rows, lengths - 1])
 
+    @torch.jit.export
+    def receptive_field(self) -> int:
+        """score_last needs only the last step (bundle contract extension, docs/bundle-format.md)."""
+        return 1
+
 
 def transitions(episodes: list[Trajectory],
                 scaler: FeatureScaler) -> tuple[torch.Tensor, torch.Tensor]:

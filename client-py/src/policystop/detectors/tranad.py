@@ -139,6 +139,11 @@ class TranADScorer(nn.Module):
                    lengths: torch.Tensor) -> torch.Tensor:
         return self.window_scores(obs, act, (lengths - 1)[:, None])[:, 0]
 
+    @torch.jit.export
+    def receptive_field(self) -> int:
+        """score_last needs only the window ending at the last step (docs/bundle-format.md)."""
+        return self.window
+
 
 def all_windows(episodes: list[Trajectory], scaler: FeatureScaler,
                 cfg: TranADConfig) -> torch.Tensor:

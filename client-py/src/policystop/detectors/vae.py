@@ -23,7 +23,9 @@ from policystop.detectors.common import (BestOnValidation, FeatureScaler, Masked
 
 @dataclasses.dataclass
 class VAEConfig(DetectorConfig):
-    epochs: int = 300  # not stated by the study; an epoch = one random prefix per demonstration
+    # not stated by the study; an epoch = one random prefix per demonstration. At 250 demos the
+    # validation loss was best at epoch 92 of 300, so 150 halve the time (~8 min) at no loss
+    epochs: int = 150
     channels: tuple[int, int, int] = (128, 64, 32)
     latent: int = 32
     kl_weight: float = 1.0

@@ -18,17 +18,26 @@ from .runner import PolicyController
 
 
 def time_policy_call(policy: DiffusionPolicy, calls: int = 50, seed: int = 0) -> dict[str, float]:
-    """Milliseconds of one `predict_action` on a single observation history (after warm-up)."""
+    """Milliseconds of one `predict_action` on a single observation history (after warm-up).
+
+    Besides wall time, the process CPU time per call: on a shared machine it is the better
+    estimate of the cost on a dedicated core (with one torch thread).
+    """
     generator = torch.Generator().manual_seed(seed)
     obs_history = torch.zeros(1, policy.config.n_obs_steps, policy.config.obs_dim)
     for _ in range(3):
         policy.predict_action(obs_history, generator)
     durations = []
+    cpu_started = time.process_time()
     for _ in range(calls):
         started = time.perf_counter()
         policy.predict_action(obs_history, generator)
         durations.append(1000.0 * (time.perf_counter() - started))
-    return {"median_ms": float(np.median(durations)), "p90_ms": float(np.percentile(durations, 90))}
+    return {
+        "median_ms": float(np.median(durations)),
+        "p90_ms": float(np.percentile(durations, 90)),
+        "cpu_ms": 1000.0 * (time.process_time() - cpu_started) / calls,
+    }
 
 
 def time_controller_rollout(policy: DiffusionPolicy, seed: int = 0) -> float:

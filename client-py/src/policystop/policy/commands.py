@@ -137,7 +137,7 @@ def policy_benchmark_command(args: argparse.Namespace) -> int:
     config = policy.config
     call = time_policy_call(policy, args.calls, args.seed)
     print(f"policy call ({config.num_inference_steps} DDIM steps, UNet {list(config.down_dims)}, 1 thread): "
-          f"median {call['median_ms']:.1f} ms, p90 {call['p90_ms']:.1f} ms")
+          f"median {call['median_ms']:.1f} ms, p90 {call['p90_ms']:.1f} ms, CPU time {call['cpu_ms']:.1f} ms")
     print(f"policy alone over {MAX_EPISODE_STEPS} steps (replanning every {config.n_action_steps}): "
           f"{time_controller_rollout(policy, args.seed):.2f} s")
     if not args.no_env:

@@ -41,8 +41,9 @@ def _step_array(values: list) -> np.ndarray:
 
 
 def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episode:
-    """One recorded episode: obs and action per step, every documented `info` signal under
-    `data` (the info of the step that executed the action), seed and labels under `meta`."""
+    """One recorded episode: obs and action per step (the action as the policy gave it; the env
+    clips it to [-1, 1]), every documented `info` signal under `data` (the info of the step that
+    executed the action), seed and labels under `meta`."""
     obs, _ = env.reset(seed=seed)
     controller.reset(seed)
     states, actions = [], []

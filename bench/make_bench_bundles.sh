@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Reproducibly makes the benchmark's detector bundles: real bundles of all six kinds, trained
+# briefly (quality is irrelevant to speed; shapes are what matter: obs 25, act 7, horizon 200),
+# calibrated on held-out demonstrations, plus a 200-episode test set for ScoreEpisodes.
+#
+#   bench/make_bench_bundles.sh [OUT_DIR]      (default bench/out)
+#
+# Idempotent: skips what already exists (delete OUT_DIR to start over).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-bench/out}
+PY=${PYTHON:-.venv/bin/python}
+EPOCHS_SCALE=${BENCH_EPOCHS_SCALE:-0.02}
+mkdir -p "$OUT"
+if [ ! -d "$OUT/demos.zarr" ]; then
+  "$PY" -m policystop.cli collect --task feeding --episodes 50 --out "$OUT/demos.zarr" --seed-start 0
+fi
+if [ ! -d "$OUT/calib.zarr" ]; then
+  "$PY" -m policystop.cli collect --task feeding --episodes 20 --out "$OUT/calib.zarr" --seed-start 1000
+fi
+if [ ! -f "$OUT/models/.done" ]; then
+  rm -rf "$OUT/models"
+  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds all --out "$OUT/models" \
+      --seed 0 --epochs-scale "$EPOCHS_SCALE"
+  "$PY" -m policystop.cli calibrate --bundles "$OUT/models" --episodes "$OUT/calib.zarr" \
+      --source demonstrations --alpha 0.1
+  touch "$OUT/models/.done"
+fi
+echo "bundles in $OUT/models"

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The serving benchmark (issue 7) in one command: builds the server and the load generator,
+# makes the benchmark bundles (bench/make_bench_bundles.sh: all six detector kinds, briefly
+# trained, obs 25 / act 7 / horizon 200), runs the load generator against the Rust server and
+# against a plain Python grpcio server, runs the in-process Python baselines, and rewrites the
+# results section of BENCHMARKS.md. Extra arguments go to `policystop.serving_bench run-all`
+# (e.g. --detectors mlp_ensemble,tranad).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export PATH="$PWD/.venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
+cargo build --release -p policystop-server -p policystop-loadgen
+bench/make_bench_bundles.sh bench/out
+.venv/bin/python -m policystop.serving_bench run-all --models bench/out/models \
+    --out bench/out/results --benchmarks-md BENCHMARKS.md "$@"

@@ -1,0 +1,51 @@
+//! Per-step cost of a bundle's module called directly from Rust on one thread (no gRPC, no pool):
+//! `score_last` on the growing prefix of 200-step episodes, as StopCheck does.
+//!
+//!   cargo run --release --example module_bench -- BUNDLE_DIR [EPISODES] [profiling:0|1] [window]
+
+use std::time::Instant;
+
+use policystop_server::bundle::load_bundle;
+use policystop_server::inference::Batch;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = std::path::PathBuf::from(&args[1]);
+    let episodes: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(5);
+    if let Some(p) = args.get(3) {
+        tch::jit::set_profiling_mode(p == "1");
+    }
+    let window: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(0);
+    tch::set_num_threads(1);
+    let _g = tch::no_grad_guard();
+    let d = load_bundle("b", &dir)?;
+    let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_dim, d.manifest.max_horizon);
+    let mut samples = Vec::new();
+    let mut first = Vec::new();
+    let mut x = 1u32;
+    let mut rnd = move || {
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        (x as f32 / u32::MAX as f32) * 2.0 - 1.0
+    };
+    for e in 0..episodes + 1 {
+        let obs: Vec<f32> = (0..h * od).map(|_| rnd()).collect();
+        let act: Vec<f32> = (0..h * ad).map(|_| rnd()).collect();
+        for t in 1..=h {
+            let s = if window > 0 { t.saturating_sub(window) } else { 0 };
+            let started = Instant::now();
+            let b = Batch::single(obs[s * od..t * od].to_vec(), act[s * ad..t * ad].to_vec(), t - s);
+            let out = d.module.score_last(&b)?;
+            std::hint::black_box(out);
+            let us = started.elapsed().as_secs_f64() * 1e6;
+            if e > 0 { samples.push(us) } else { first.push(us) }
+        }
+    }
+    first.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    println!("first episode: p50 {:.0} us, mean {:.0} us", first[first.len() / 2], first.iter().sum::<f64>() / first.len() as f64);
+    samples.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let q = |p: f64| samples[((samples.len() - 1) as f64 * p) as usize];
+    println!("{} p50 {:.0} us  p90 {:.0}  p99 {:.0}  min {:.0}", dir.display(), q(0.5), q(0.9), q(0.99), samples[0]);
+    Ok(())
+}

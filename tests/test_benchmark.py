@@ -1,0 +1,58 @@
+"""The benchmark command end to end at smoke size: every stage runs, every report file appears,
+and a second run skips every stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import SERVER_BIN
+
+KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
+
+
+def run_benchmark(workdir, report):
+    env = {**os.environ, "POLICYSTOP_SERVER_BIN": str(SERVER_BIN), "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "policystop.cli", "benchmark", "--preset", "smoke", "--tasks",
+         "feeding", "--workdir", str(workdir), "--report", str(report)],
+        env=env, capture_output=True, text=True, timeout=1200)
+
+
+@pytest.mark.timeout(1500)
+def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
+    workdir, report = tmp_path / "work", tmp_path / "report"
+    first = run_benchmark(workdir, report)
+    assert first.returncode == 0, first.stderr[-4000:]
+
+    task = report / "feeding"
+    expected = ["evaluation.md", "evaluation.csv", "evaluation.json", "deployment.md",
+                "deployment.csv", "deployment.json", "demonstration.png"]
+    expected += [f"{prefix}_feeding-{kind}.png" for kind in KINDS for prefix in ("roc", "scores")]
+    missing = [name for name in expected if not (task / name).is_file()]
+    assert not missing, missing
+    for name in ("summary.md", "summary.json"):
+        assert (report / name).is_file()
+
+    summary = json.loads((report / "summary.json").read_text())
+    assert summary["preset"] == "smoke" and summary["seed"] == 0
+    evaluation = summary["results"]["feeding"]["evaluation"]
+    assert evaluation["n_episodes"] == 12
+    assert {r["detector"] for r in evaluation["results"]} == {f"feeding-{k}" for k in KINDS}
+    deployment = summary["results"]["feeding"]["deployment"]
+    assert [d["episodes"] for d in deployment] == [3] * len(KINDS)
+    for d in deployment:
+        assert abs(d["success"] + d["failure"] + d["stopped"] - 1.0) < 1e-9
+    for kind in KINDS:
+        manifest = json.loads((workdir / "models" / f"feeding-{kind}" / "manifest.json").read_text())
+        assert manifest["calibration"]["source"] == "demonstrations"
+        assert len(manifest["calibration"]["thresholds"]) == 200
+
+    second = run_benchmark(workdir, report)
+    assert second.returncode == 0, second.stderr[-4000:]
+    assert "running" not in "\n".join(l for l in second.stderr.splitlines() if "[benchmark" in l
+                                      and "feeding/" in l), second.stderr[-3000:]

@@ -1,0 +1,145 @@
+"""The serving levers of issue 7, end to end: cross-session batching, the `receptive_field()`
+window, and `--score-every`. Each must leave every served score equal to the full-prefix score of
+the same module computed in Python (to 1e-5), except where --score-every repeats a score by design.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import make_bundles as mb
+from conftest import start_server
+from policystop.bundle import Manifest, write_bundle
+from policystop.client import StopCheckClient
+
+T = 50
+WINDOWED = "lever-windowed"
+LYING = "lever-lying-window"
+
+
+class WindowedDetector(torch.nn.Module):
+    """Per-step score from a causal conv over the last `kernel` steps: receptive field = kernel."""
+
+    def __init__(self, stats: mb.Statistics, kernel: int = 4):
+        super().__init__()
+        self.register_buffer("obs_mean", torch.tensor(stats.obs_mean))
+        self.register_buffer("obs_std", torch.tensor(stats.obs_std))
+        generator = torch.Generator().manual_seed(5)
+        self.conv = torch.nn.Conv1d(stats.obs_dim + stats.act_dim, 3, kernel)
+        with torch.no_grad():
+            self.conv.weight.copy_(torch.randn(self.conv.weight.shape, generator=generator) * 0.3)
+        self.kernel = kernel
+
+    def forward(self, obs, act, lengths):
+        z = (obs - self.obs_mean) / self.obs_std
+        x = torch.cat([z, act], dim=-1).transpose(1, 2)
+        h = self.conv(F.pad(x, (self.kernel - 1, 0)))
+        return (z * z).mean(dim=-1) + torch.tanh(h).pow(2).mean(dim=1)
+
+    @torch.jit.export
+    def score_last(self, obs, act, lengths):
+        last = (lengths - 1).unsqueeze(1)
+        return self.forward(obs, act, lengths).gather(1, last).squeeze(1)
+
+    @torch.jit.export
+    def receptive_field(self) -> int:
+        return self.kernel
+
+
+class LyingWindow(mb.CumulativeMeanDetector):
+    """Claims a receptive field of 1 but scores the whole prefix: the server must refuse it."""
+
+    @torch.jit.export
+    def receptive_field(self) -> int:
+        return 1
+
+
+@pytest.fixture(scope="module")
+def lever_models(tmp_path_factory):
+    models = tmp_path_factory.mktemp("lever-models")
+    fixtures = mb.make_fixture_bundles(models)
+    stats = fixtures.statistics
+    windowed = torch.jit.script(WindowedDetector(stats).eval())
+    write_bundle(models / WINDOWED, windowed, mb._manifest(
+        "fixture_windowed", stats, T, "running_max", 1,
+        mb._calibrate(windowed, "running_max", stats, T, 400)))
+    lying = torch.jit.script(LyingWindow(stats, seed=3).eval())
+    write_bundle(models / LYING, lying, Manifest(
+        kind="fixture_lying", obs_dim=stats.obs_dim, act_dim=stats.act_dim, max_horizon=T,
+        aggregation="instantaneous", calibration=None))
+    return fixtures
+
+
+@pytest.fixture(scope="module")
+def batching_server(lever_models, server_logs):
+    # a long batch wait makes concurrent sessions' steps share module calls
+    process = start_server(lever_models.models_dir, server_logs, "levers-batching",
+                           "--max-batch", "16", "--batch-wait-us", "3000")
+    yield process
+    process.stop()
+
+
+def run_sessions(target: str, detector: str, episodes: list, prefix: str) -> list[list[float]]:
+    scores: list[list[float] | None] = [None] * len(episodes)
+    errors: list[BaseException] = []
+
+    def one(i: int) -> None:
+        try:
+            with StopCheckClient(target, step_deadline_s=10.0) as client, \
+                    client.open_session(detector, f"{prefix}-{i}") as session:
+                obs, act = episodes[i]
+                decisions = [session.step(o, a) for o, a in zip(obs, act)]
+                assert all(d.accepted and not d.fail_closed for d in decisions), decisions
+                scores[i] = [d.score for d in decisions]
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(len(episodes))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    return scores
+
+
+@pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED])
+def test_batched_concurrent_sessions_match_python(batching_server, lever_models, detector):
+    episodes = [mb.normal_episode(lever_models.statistics, seed=100 + i, length=T)
+                for i in range(8)]
+    served = run_sessions(batching_server.target, detector, episodes, f"batch-{detector}")
+    for (obs, act), scores in zip(episodes, served):
+        expected = mb.reference_scores(lever_models.bundle(detector), obs, act)
+        np.testing.assert_allclose(scores, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_receptive_field_that_changes_scores_is_refused(batching_server):
+    log = batching_server.log()
+    assert LYING in log and "receptive_field" in log, log[-3000:]
+    with StopCheckClient(batching_server.target) as client:
+        names = {d.name for d in client.list_detectors()}
+    assert WINDOWED in names and LYING not in names
+
+
+def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_logs):
+    k = 3
+    server = start_server(lever_models.models_dir, server_logs, "levers-score-every",
+                          "--score-every", str(k))
+    try:
+        obs, act = mb.normal_episode(lever_models.statistics, seed=7, length=T)
+        (inst,) = run_sessions(server.target, mb.INST, [(obs, act)], "every-inst")
+        (windowed,) = run_sessions(server.target, WINDOWED, [(obs, act)], "every-win")
+    finally:
+        server.stop()
+    expected = mb.reference_scores(lever_models.bundle(mb.INST), obs, act)
+    for t in range(T):
+        scored = t - t % k
+        assert inst[t] == pytest.approx(expected[scored], rel=1e-5, abs=1e-5), t
+    # a detector with a receptive field is cheap per step: always scored
+    np.testing.assert_allclose(windowed, mb.reference_scores(lever_models.bundle(WINDOWED), obs, act),
+                               rtol=1e-5, atol=1e-5)
