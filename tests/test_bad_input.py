@@ -173,6 +173,18 @@ def test_empty_detector_or_episode_id_is_invalid_argument(client, detector, epis
     assert raised.value.code == grpc.StatusCode.INVALID_ARGUMENT
 
 
+@pytest.mark.parametrize("episode,labels", [
+    ("ep-forged\n2026-01-01T00:00:00Z  INFO fake log line", None),
+    ("x" * 257, None),
+    ("ep-label-newline", {"robot": "r1\rINFO forged"}),
+    ("ep-too-many-labels", {f"k{i}": "v" for i in range(33)}),
+])
+def test_logged_client_text_is_bounded_and_printable(client, episode, labels):
+    with pytest.raises(SessionOpenError) as raised:
+        client.open_session(mb.RUNMAX, episode, labels=labels)
+    assert raised.value.code == grpc.StatusCode.INVALID_ARGUMENT
+
+
 def test_unknown_detector_is_not_found(client, episode_id):
     with pytest.raises(SessionOpenError) as raised:
         client.open_session("no-such-detector", episode_id)

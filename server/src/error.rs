@@ -53,6 +53,8 @@ pub enum OpenError {
     AlreadyOpened,
     #[error("{0} must not be empty")]
     Empty(&'static str),
+    #[error("{field} {problem}")]
+    BadText { field: &'static str, problem: String },
     #[error("unknown detector `{0}`")]
     UnknownDetector(String),
     #[error("detector `{0}` has no calibrated thresholds; StopCheck needs them")]
@@ -70,7 +72,7 @@ impl From<OpenError> for tonic::Status {
             OpenError::NotOpened | OpenError::AlreadyOpened | OpenError::Uncalibrated(_) => {
                 tonic::Status::failed_precondition(msg)
             }
-            OpenError::Empty(_) => tonic::Status::invalid_argument(msg),
+            OpenError::Empty(_) | OpenError::BadText { .. } => tonic::Status::invalid_argument(msg),
             OpenError::UnknownDetector(_) => tonic::Status::not_found(msg),
             OpenError::EpisodeInUse(_) => tonic::Status::already_exists(msg),
             OpenError::TableFull(_) => tonic::Status::resource_exhausted(msg),

@@ -213,6 +213,21 @@ async fn serve_session(
     }
 }
 
+const MAX_CLIENT_TEXT: usize = 256;
+const MAX_LABELS: usize = 32;
+
+/// Episode ids and labels are logged: bounded length and no control characters, so a client
+/// cannot forge log lines or flood the log.
+fn check_client_text(field: &'static str, text: &str) -> Result<(), OpenError> {
+    if text.len() > MAX_CLIENT_TEXT {
+        return Err(OpenError::BadText { field, problem: format!("longer than {MAX_CLIENT_TEXT} bytes") });
+    }
+    if text.chars().any(char::is_control) {
+        return Err(OpenError::BadText { field, problem: "contains control characters".into() });
+    }
+    Ok(())
+}
+
 fn open_session(
     state: &ServiceState,
     open: &pb::OpenSession,
@@ -222,6 +237,14 @@ fn open_session(
     }
     if open.episode_id.is_empty() {
         return Err(OpenError::Empty("episode_id"));
+    }
+    check_client_text("episode_id", &open.episode_id)?;
+    if open.labels.len() > MAX_LABELS {
+        return Err(OpenError::BadText { field: "labels", problem: format!("more than {MAX_LABELS}") });
+    }
+    for (key, value) in &open.labels {
+        check_client_text("label key", key)?;
+        check_client_text("label value", value)?;
     }
     let detector = state
         .detectors

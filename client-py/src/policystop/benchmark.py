@@ -192,8 +192,7 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
     task = paths.task
     names = [paths.bundle(k).name for k in preset.kinds]
     task_report = report / task
-    metadata = [("authorization", f"Bearer {token}")] if token else None
-    with StopCheckClient(server, metadata=metadata) as client:
+    with StopCheckClient(server, token=token) as client:
         log(f"{task}: ScoreEpisodes on {paths.test}")
         evaluation = evaluate(client, names, paths.test, task_report)
     unguarded = EpisodeStore(paths.test)
@@ -275,8 +274,7 @@ def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Pat
     marks = {0, 40, 80, 120, 160, 199}
     env = gym.make(env_id_of(paths.task), render_mode="rgb_array")
     controller = PolicyController(DiffusionPolicy.from_checkpoint(paths.policy, "cpu"))
-    metadata = [("authorization", f"Bearer {token}")] if token else None
-    with StopCheckClient(server, step_deadline_s=1.0, metadata=metadata) as client:
+    with StopCheckClient(server, step_deadline_s=1.0, token=token) as client:
         episode, _ = run_guarded_episode(env, controller, client, detector, seed, episode_tag="figure-probe")
         stop = int(episode.meta["stop_step"])
         if stop >= 0:

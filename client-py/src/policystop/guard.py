@@ -13,21 +13,19 @@ compares the two.
 
 from __future__ import annotations
 
-import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from policystop.client import Decision, StopCheckClient
-from policystop.data import Episode, EpisodeStore, EpisodeWriter
+from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.policy.diffusion import DiffusionPolicy
 from policystop.policy.labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, unsafe_label
-from policystop.policy.rollout import env_id_of
+from policystop.policy.rollout import env_id_of, record_seeds
 from policystop.policy.runner import PolicyController
 
 HOLD = np.zeros(7, dtype=np.float32)
@@ -115,9 +113,8 @@ def _start_worker(policy_path: str, task: str, settings: GuardSettings) -> None:
     torch.set_num_threads(1)
     _worker["env"] = gym.make(env_id_of(task))
     _worker["controller"] = PolicyController(DiffusionPolicy.from_checkpoint(policy_path, "cpu"))
-    metadata = [("authorization", f"Bearer {settings.token}")] if settings.token else None
     _worker["client"] = StopCheckClient(settings.server, step_deadline_s=settings.step_deadline_s,
-                                        metadata=metadata)
+                                        token=settings.token)
     _worker["detector"] = settings.detector
 
 
@@ -134,22 +131,9 @@ def guarded_rollouts(policy_path: str | Path, task: str, settings: GuardSettings
     attrs = {"task": task, "detector": settings.detector, "policy": str(policy_path),
              "seeds": seeds, "step_deadline_s": settings.step_deadline_s,
              "max_episode_steps": MAX_EPISODE_STEPS, "safety_limits": SAFETY_LIMITS}
-    initargs = (str(policy_path), task, settings)
-    bar = dict(total=len(seeds), desc=f"guarded {settings.detector}", disable=not progress,
-               dynamic_ncols=True)
-    recorded: list[Episode] = []
-    with EpisodeWriter(out_path, mode="w", attrs=attrs) as writer:
-        if workers <= 1:
-            _start_worker(*initargs)
-            for seed in tqdm(seeds, **bar):
-                recorded.append(_run_seed(seed))
-                writer.append(recorded[-1])
-        else:
-            with multiprocessing.get_context("spawn").Pool(workers, _start_worker, initargs) as pool:
-                for episode in tqdm(pool.imap(_run_seed, seeds), **bar):
-                    recorded.append(episode)
-                    writer.append(episode)
-    return recorded
+    return record_seeds(seeds, _start_worker, (str(policy_path), task, settings), _run_seed,
+                        out_path, attrs, workers, desc=f"guarded {settings.detector}",
+                        progress=progress)
 
 
 @dataclass

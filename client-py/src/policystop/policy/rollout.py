@@ -126,18 +126,26 @@ def rollout(
         "safety_limits": SAFETY_LIMITS,
         "info_alignment": "data/<info key>[t] is the info of the step that executed data/action[t]",
     }
-    bar = dict(total=len(seeds), desc=f"rollout {task}", disable=not progress, dynamic_ncols=True)
+    return record_seeds(seeds, _start_worker, initargs, _run_seed, out_path, attrs, workers,
+                        desc=f"rollout {task}", progress=progress)
+
+
+def record_seeds(seeds: list[int], start_worker, initargs: tuple, run_seed, out_path: str | Path,
+                 attrs: dict, workers: int, desc: str, progress: bool = True) -> list[Episode]:
+    """Runs `run_seed` for every seed in worker processes set up by `start_worker(*initargs)` and
+    commits each episode to a new store as it arrives, in seed order."""
+    bar = dict(total=len(seeds), desc=desc, disable=not progress, dynamic_ncols=True)
     recorded = []
     with EpisodeWriter(out_path, mode="w", attrs=attrs) as writer:
         if workers <= 1:
-            _start_worker(*initargs)
+            start_worker(*initargs)
             for seed in tqdm(seeds, **bar):
-                recorded.append(_run_seed(seed))
+                recorded.append(run_seed(seed))
                 writer.append(recorded[-1])
         else:
             # spawn: a fresh interpreter per worker, no forked pybullet or torch thread state.
-            with multiprocessing.get_context("spawn").Pool(workers, _start_worker, initargs) as pool:
-                for episode in tqdm(pool.imap(_run_seed, seeds), **bar):
+            with multiprocessing.get_context("spawn").Pool(workers, start_worker, initargs) as pool:
+                for episode in tqdm(pool.imap(run_seed, seeds), **bar):
                     recorded.append(episode)
                     writer.append(episode)
     return recorded
