@@ -9,7 +9,6 @@ import os
 from pathlib import Path
 
 from setuptools import setup
-from setuptools.command.build_py import build_py
 
 HERE = Path(__file__).resolve().parent
 PROTO_ROOT = Path(os.environ.get("POLICYSTOP_PROTO_DIR", HERE.parent / "proto")).resolve()
@@ -40,10 +39,9 @@ def generate_stubs() -> None:
     (stub_dir / "PROTO_SHA256").write_text(proto_digest(PROTO_ROOT) + "\n")
 
 
-class BuildPyWithStubs(build_py):
-    def run(self):
-        generate_stubs()
-        super().run()
+# Generated before setup() so that package discovery finds policystop.v1 in wheels and editable
+# installs alike. An unpacked sdist has no ../proto but already carries the stubs.
+if PROTO_ROOT.is_dir():
+    generate_stubs()
 
-
-setup(cmdclass={"build_py": BuildPyWithStubs}, package_data={"policystop.v1": ["PROTO_SHA256"]})
+setup(package_data={"policystop.v1": ["PROTO_SHA256"]})

@@ -103,6 +103,8 @@ def write_bundle(directory: str | os.PathLike, module: torch.jit.ScriptModule,
         torch.jit.save(module, str(staging / manifest.module_file))
         manifest.module_sha256 = sha256_file(staging / manifest.module_file)
         (staging / MANIFEST_FILE).write_text(manifest.to_json() + "\n")
+        # mkdtemp makes the directory 0700; a server running as another user must read it.
+        staging.chmod(0o755)
         if directory.exists():
             shutil.rmtree(directory)
         os.replace(staging, directory)

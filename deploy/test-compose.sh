@@ -1,0 +1,134 @@
+#!/usr/bin/env bash
+# CI step (separate from ./scripts/test.sh): builds the base image (if needed) and the two images,
+# runs a short compose benchmark to completion and checks the report folder.
+#
+#   deploy/test-compose.sh [--skip-build] [--fleet]
+#
+#   --skip-build   use the images as they are (fails if one is missing)
+#   --fleet        also start client-2 (a second robot, profile "fleet") and check its report
+# Environment:
+#   BASE_IMAGE                    as for build-images.sh (default: the local debootstrap base)
+#   POLICYSTOP_COMPOSE_MODE       auto (default) | benchmark | interim: `benchmark` runs the
+#                                 commands of docker-compose.yml; `interim` adds
+#                                 docker-compose.interim.yml (demonstrations + fixture bundles);
+#                                 auto picks benchmark when the client image has the command
+#   POLICYSTOP_COMPOSE_TIMEOUT_S  bound on the compose run (default 2400 s)
+#   POLICYSTOP_BUILD_TIMEOUT_S    bound on the image builds (default 3600 s; the first client build
+#                                 downloads ~4 GB of wheels from PyPI)
+#   POLICYSTOP_REPORT_DIR         where the report goes (default: a new folder under /tmp)
+#   POLICYSTOP_PRESET, POLICYSTOP_TASKS, POLICYSTOP_SEED   passed to the benchmark (small, feeding, 0)
+set -euo pipefail
+
+DEPLOY="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+COMPOSE_TIMEOUT_S="${POLICYSTOP_COMPOSE_TIMEOUT_S:-2400}"
+BUILD_TIMEOUT_S="${POLICYSTOP_BUILD_TIMEOUT_S:-3600}"
+MODE="${POLICYSTOP_COMPOSE_MODE:-auto}"
+PROJECT="${POLICYSTOP_COMPOSE_PROJECT:-policystop-test}"
+export POLICYSTOP_CLIENT_IMAGE="${POLICYSTOP_CLIENT_IMAGE:-policystop/client:latest}"
+export POLICYSTOP_SERVER_IMAGE="${POLICYSTOP_SERVER_IMAGE:-policystop/server:latest}"
+SKIP_BUILD=0 FLEET=0
+for arg in "$@"; do
+  case "$arg" in
+    --skip-build) SKIP_BUILD=1 ;;
+    --fleet) FLEET=1 ;;
+    *) echo "unknown argument $arg" >&2; exit 2 ;;
+  esac
+done
+
+log() { printf '\033[1m[test-compose]\033[0m %s\n' "$*" >&2; }
+fail() { log "FAILED: $*"; exit 1; }
+
+if [ "$SKIP_BUILD" = 0 ]; then
+  SERVER_IMAGE="$POLICYSTOP_SERVER_IMAGE" CLIENT_IMAGE="$POLICYSTOP_CLIENT_IMAGE" \
+    timeout "$BUILD_TIMEOUT_S" "$DEPLOY/build-images.sh" || fail "building the images"
+fi
+for image in "$POLICYSTOP_SERVER_IMAGE" "$POLICYSTOP_CLIENT_IMAGE"; do
+  docker image inspect "$image" >/dev/null 2>&1 || fail "no image $image (run deploy/build-images.sh)"
+done
+
+if [ "$MODE" = auto ]; then
+  if docker run --rm "$POLICYSTOP_CLIENT_IMAGE" policystop benchmark --help >/dev/null 2>&1; then
+    MODE=benchmark
+  else
+    MODE=interim
+  fi
+fi
+files=(-f "$DEPLOY/docker-compose.yml")
+[ "$MODE" = interim ] && files+=(-f "$DEPLOY/docker-compose.interim.yml")
+[ "$MODE" = benchmark ] || [ "$MODE" = interim ] || fail "POLICYSTOP_COMPOSE_MODE=$MODE"
+
+if docker compose version >/dev/null 2>&1; then COMPOSE=(docker compose); else COMPOSE=(docker-compose); fi
+profiles=()
+[ "$FLEET" = 1 ] && profiles=(--profile fleet)
+compose() { "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "${profiles[@]}" "$@"; }
+
+export POLICYSTOP_REPORT_DIR="${POLICYSTOP_REPORT_DIR:-$(mktemp -d /tmp/policystop-compose-report.XXXXXX)}"
+mkdir -p "$POLICYSTOP_REPORT_DIR"
+REPORT="$(cd "$POLICYSTOP_REPORT_DIR" && pwd)"
+export POLICYSTOP_REPORT_DIR="$REPORT"
+log "mode $MODE, project $PROJECT, report $REPORT, bound ${COMPOSE_TIMEOUT_S} s"
+
+followers=()
+cleanup() {
+  local pid
+  for pid in "${followers[@]}"; do kill "$pid" 2>/dev/null || true; done
+  compose down -v --remove-orphans >/dev/null 2>&1 || true
+}
+trap cleanup EXIT
+compose down -v --remove-orphans >/dev/null 2>&1 || true
+
+# `up --abort-on-container-exit` cannot be used: it aborts as soon as `prepare` exits (with 0, as
+# it should). So: `up -d client` (it waits for prepare to complete and the server to be healthy,
+# then starts the client), `docker wait` on the clients, logs followed meanwhile.
+follow_prepare() {
+  local cid=""
+  while [ -z "$cid" ]; do sleep 1; cid="$(compose ps -q prepare 2>/dev/null || true)"; done
+  docker logs -f "$cid" 2>&1 | sed -u 's/^/prepare | /'
+}
+follow_prepare & followers+=($!)
+
+start=$SECONDS
+clients=(client)
+[ "$FLEET" = 1 ] && clients+=(client-2)
+rc=0
+timeout "$COMPOSE_TIMEOUT_S" "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "${profiles[@]}" up -d "${clients[@]}" || rc=$?
+if [ "$rc" != 0 ]; then
+  compose logs --no-color --tail=50 || true
+  [ "$rc" = 124 ] && fail "out of time (${COMPOSE_TIMEOUT_S} s) before the clients started"
+  fail "compose up (prepare failed, or the server never became healthy)"
+fi
+log "prepare completed and the server is healthy after $(( SECONDS - start )) s; clients running"
+compose logs -f --no-color server "${clients[@]}" & followers+=($!)
+
+status=0
+for service in "${clients[@]}"; do
+  cid="$(compose ps -q "$service")"
+  left=$(( COMPOSE_TIMEOUT_S - (SECONDS - start) ))
+  [ "$left" -gt 0 ] || fail "out of time"
+  code="$(timeout "$left" docker wait "$cid")" || fail "$service did not finish within the bound"
+  log "$service exited with $code"
+  [ "$code" = 0 ] || status=1
+done
+health="$(docker inspect -f '{{.State.Health.Status}}' "$(compose ps -q server)")"
+log "server health at the end: $health"
+[ "$health" = healthy ] || status=1
+[ "$status" = 0 ] || fail "a client failed or the server is not healthy"
+
+# The report folder.
+check_report() { # dir
+  local dir="$1"
+  if [ "$MODE" = interim ]; then
+    { [ -s "$dir/summary.json" ] && [ -s "$dir/summary.md" ]; } || fail "no summary in $dir"
+    if grep -q FAILED "$dir/summary.md"; then fail "a check failed in $dir/summary.md"; fi
+  else
+    local kind
+    for kind in md csv json png; do
+      [ -n "$(find "$dir" -maxdepth 2 -name "*.$kind" -size +0 -print -quit)" ] \
+        || fail "no .$kind file in $dir"
+    done
+  fi
+  log "report $dir: $(find "$dir" -type f | wc -l) files"
+}
+check_report "$REPORT"
+[ "$FLEET" = 1 ] && check_report "$REPORT/client-2"
+log "OK: compose $MODE run completed in $(( SECONDS - start )) s; report in $REPORT"
