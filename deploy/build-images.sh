@@ -80,7 +80,9 @@ stage_client() {
 build() { # image dockerfile context
   local start=$SECONDS
   log "docker build $1 (FROM $BASE_IMAGE)"
-  docker build --force-rm --build-arg BASE_IMAGE="$BASE_IMAGE" -t "$1" -f "$2" "$3"
+  docker build --force-rm --build-arg BASE_IMAGE="$BASE_IMAGE" \
+    --build-arg POLICYSTOP_GIT_COMMIT="$(git -C "$ROOT" rev-parse HEAD 2>/dev/null || true)" \
+    -t "$1" -f "$2" "$3"
   log "built $1 in $(( SECONDS - start )) s: $(size "$1")"
 }
 

@@ -38,5 +38,9 @@ RUN pip install --quiet --no-deps --no-build-isolation /opt/policystop/src/clien
  && python -c "import policystop.v1.policystop_pb2_grpc, policystop.cli; print('policystop stubs OK')" \
  && policystop --help >/dev/null
 
+# The commit the package was built from, for the benchmark's summary (there is no checkout here).
+ARG POLICYSTOP_GIT_COMMIT=""
+ENV POLICYSTOP_GIT_COMMIT=${POLICYSTOP_GIT_COMMIT}
+
 WORKDIR /work
 CMD ["policystop", "--help"]

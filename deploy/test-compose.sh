@@ -8,21 +8,19 @@
 #   --fleet        also start client-2 (a second robot, profile "fleet") and check its report
 # Environment:
 #   BASE_IMAGE                    as for build-images.sh (default: the local debootstrap base)
-#   POLICYSTOP_COMPOSE_MODE       auto (default) | benchmark | interim: `benchmark` runs the
-#                                 commands of docker-compose.yml; `interim` adds
-#                                 docker-compose.interim.yml (demonstrations + fixture bundles);
-#                                 auto picks benchmark when the client image has the command
 #   POLICYSTOP_COMPOSE_TIMEOUT_S  bound on the compose run (default 2400 s)
 #   POLICYSTOP_BUILD_TIMEOUT_S    bound on the image builds (default 3600 s; the first client build
 #                                 downloads ~4 GB of wheels from PyPI)
 #   POLICYSTOP_REPORT_DIR         where the report goes (default: a new folder under /tmp)
-#   POLICYSTOP_PRESET, POLICYSTOP_TASKS, POLICYSTOP_SEED   passed to the benchmark (small, feeding, 0)
+#   POLICYSTOP_PRESET, POLICYSTOP_TASKS, POLICYSTOP_SEED   passed to the benchmark (default smoke,
+#                                 feeding, 0: every stage and report file in a few minutes;
+#                                 POLICYSTOP_PRESET=small runs the README's main job in compose)
 set -euo pipefail
 
 DEPLOY="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 COMPOSE_TIMEOUT_S="${POLICYSTOP_COMPOSE_TIMEOUT_S:-2400}"
 BUILD_TIMEOUT_S="${POLICYSTOP_BUILD_TIMEOUT_S:-3600}"
-MODE="${POLICYSTOP_COMPOSE_MODE:-auto}"
+export POLICYSTOP_PRESET="${POLICYSTOP_PRESET:-smoke}"
 PROJECT="${POLICYSTOP_COMPOSE_PROJECT:-policystop-test}"
 export POLICYSTOP_CLIENT_IMAGE="${POLICYSTOP_CLIENT_IMAGE:-policystop/client:latest}"
 export POLICYSTOP_SERVER_IMAGE="${POLICYSTOP_SERVER_IMAGE:-policystop/server:latest}"
@@ -46,16 +44,7 @@ for image in "$POLICYSTOP_SERVER_IMAGE" "$POLICYSTOP_CLIENT_IMAGE"; do
   docker image inspect "$image" >/dev/null 2>&1 || fail "no image $image (run deploy/build-images.sh)"
 done
 
-if [ "$MODE" = auto ]; then
-  if docker run --rm "$POLICYSTOP_CLIENT_IMAGE" policystop benchmark --help >/dev/null 2>&1; then
-    MODE=benchmark
-  else
-    MODE=interim
-  fi
-fi
 files=(-f "$DEPLOY/docker-compose.yml")
-[ "$MODE" = interim ] && files+=(-f "$DEPLOY/docker-compose.interim.yml")
-[ "$MODE" = benchmark ] || [ "$MODE" = interim ] || fail "POLICYSTOP_COMPOSE_MODE=$MODE"
 
 if docker compose version >/dev/null 2>&1; then COMPOSE=(docker compose); else COMPOSE=(docker-compose); fi
 profiles=()
@@ -66,7 +55,7 @@ export POLICYSTOP_REPORT_DIR="${POLICYSTOP_REPORT_DIR:-$(mktemp -d /tmp/policyst
 mkdir -p "$POLICYSTOP_REPORT_DIR"
 REPORT="$(cd "$POLICYSTOP_REPORT_DIR" && pwd)"
 export POLICYSTOP_REPORT_DIR="$REPORT"
-log "mode $MODE, project $PROJECT, report $REPORT, bound ${COMPOSE_TIMEOUT_S} s"
+log "preset $POLICYSTOP_PRESET, project $PROJECT, report $REPORT, bound ${COMPOSE_TIMEOUT_S} s"
 
 followers=()
 cleanup() {
@@ -117,18 +106,14 @@ log "server health at the end: $health"
 # The report folder.
 check_report() { # dir
   local dir="$1"
-  if [ "$MODE" = interim ]; then
-    { [ -s "$dir/summary.json" ] && [ -s "$dir/summary.md" ]; } || fail "no summary in $dir"
-    if grep -q FAILED "$dir/summary.md"; then fail "a check failed in $dir/summary.md"; fi
-  else
-    local kind
-    for kind in md csv json png; do
-      [ -n "$(find "$dir" -maxdepth 2 -name "*.$kind" -size +0 -print -quit)" ] \
-        || fail "no .$kind file in $dir"
-    done
-  fi
+  local kind
+  for kind in md csv json png; do
+    [ -n "$(find "$dir" -maxdepth 2 -name "*.$kind" -size +0 -print -quit)" ] \
+      || fail "no .$kind file in $dir"
+  done
+  [ -s "$dir/summary.json" ] || fail "no summary.json in $dir"
   log "report $dir: $(find "$dir" -type f | wc -l) files"
 }
 check_report "$REPORT"
 [ "$FLEET" = 1 ] && check_report "$REPORT/client-2"
-log "OK: compose $MODE run completed in $(( SECONDS - start )) s; report in $REPORT"
+log "OK: compose $POLICYSTOP_PRESET run completed in $(( SECONDS - start )) s; report in $REPORT"

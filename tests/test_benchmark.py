@@ -15,11 +15,11 @@ from conftest import SERVER_BIN
 KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
 
 
-def run_benchmark(workdir, report):
+def run_benchmark(workdir, report, *extra):
     env = {**os.environ, "POLICYSTOP_SERVER_BIN": str(SERVER_BIN), "OMP_NUM_THREADS": "1"}
     return subprocess.run(
         [sys.executable, "-m", "policystop.cli", "benchmark", "--preset", "smoke", "--tasks",
-         "feeding", "--workdir", str(workdir), "--report", str(report)],
+         "feeding", "--workdir", str(workdir), "--report", str(report), *extra],
         env=env, capture_output=True, text=True, timeout=1200)
 
 
@@ -56,3 +56,13 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     assert second.returncode == 0, second.stderr[-4000:]
     assert "running" not in "\n".join(l for l in second.stderr.splitlines() if "[benchmark" in l
                                       and "feeding/" in l), second.stderr[-3000:]
+
+    # the policy stages alone: all up to date, so only the policy report is written
+    policy = run_benchmark(workdir, report, "--stages", "policy")
+    assert policy.returncode == 0, policy.stderr[-4000:]
+    assert "running" not in policy.stderr, policy.stderr[-3000:]
+    written = json.loads((task / "policy.json").read_text())
+    assert written["test"]["episodes"] == 12
+    assert written["test"]["failures"] == evaluation["label_counts"]["failure"]
+    assert written["policy_call"]["median_ms"] > 0
+    assert "success rate" in (task / "policy.md").read_text()

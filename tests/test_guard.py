@@ -14,12 +14,12 @@ import torch
 
 from conftest import start_server
 from policystop.calibrate import calibrate_bundle
-from policystop.client import StopCheckClient
+from policystop.client import SessionOpenError, StopCheckClient
 from policystop.detectors import Trajectory, make_detector
 from policystop.envs import make_env
 from policystop.experts import make_expert, run_episode
 from policystop.experts.runner import expert_seed
-from policystop.guard import HOLD, run_guarded_episode
+from policystop.guard import HOLD, robot_id, run_guarded_episode
 
 DETECTOR = "feeding-mlp_ensemble"
 JOINTS = slice(10, 17)  # Feeding observation: spoon pos 3, quat 4, spoon-mouth 3, joints 7, ...
@@ -128,3 +128,23 @@ def test_server_killed_mid_episode_halts_the_robot_fail_closed(feeding_models, s
     assert stop == kill_at
     assert (episode.action[stop:] == HOLD).all()
     assert held_after(episode, stop) < 0.01
+
+
+def test_robots_sharing_a_server_run_the_same_seed_side_by_side(guard_server, monkeypatch):
+    """Episode ids carry the robot: a fleet running the same seeds does not collide, while the
+    same robot cannot open one episode twice."""
+    env = make_env("feeding")
+    seed = 1002
+    try:
+        with StopCheckClient(guard_server.target, step_deadline_s=5.0) as client:
+            monkeypatch.setenv("POLICYSTOP_ROBOT_ID", "robot-a")
+            with client.open_session(DETECTOR, f"{robot_id()}/guarded-{seed}"):
+                monkeypatch.setenv("POLICYSTOP_ROBOT_ID", "robot-b")
+                episode, _ = run_guarded_episode(env, ExpertController(env), client, DETECTOR, seed)
+                assert episode.meta["success"] and not episode.meta["stopped"], episode.meta
+                monkeypatch.setenv("POLICYSTOP_ROBOT_ID", "robot-a")
+                with pytest.raises(SessionOpenError) as refused:
+                    run_guarded_episode(env, ExpertController(env), client, DETECTOR, seed)
+                assert refused.value.code.name == "ALREADY_EXISTS"
+    finally:
+        env.close()

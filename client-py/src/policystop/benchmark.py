@@ -10,6 +10,10 @@ compose benchmark runs `prepare` in one container and `evaluate` in others again
 - `prepare`: everything up to calibrated bundles in `<workdir>/models/<task>-<kind>/`,
 - `evaluate`: everything that needs the server (it starts one unless `--server` is given).
 
+`policy` runs only the first part of `prepare` (demonstrations, policy, test and calibration
+rollouts) and writes the policy report (success rate, kinds of failure, cost of a call) to
+`<report>/<task>/policy.{md,json}`: the policy issue's targets, without the detectors.
+
 Every stage records what it was run with in `<workdir>/<task>/stages/<stage>.json`; a stage whose
 record matches and whose outputs exist is skipped, so an interrupted run resumes where it stopped
 (collection and policy training also resume inside the stage).
@@ -19,7 +23,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -37,7 +43,7 @@ CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration see
 @dataclass(frozen=True)
 class Preset:
     demos: dict[str, int]
-    policy_iters: int
+    policy_iters: dict[str, int]
     test_episodes: int
     calibration_episodes: int
     detector_epochs_scale: float
@@ -53,17 +59,22 @@ class Preset:
 
 PRESETS = {
     # A few minutes: every stage and every report file, numbers meaningless (the tests run it).
-    "smoke": Preset(demos={t: 20 for t in TASK_NAMES}, policy_iters=4, test_episodes=12,
+    "smoke": Preset(demos={t: 20 for t in TASK_NAMES}, policy_iters={t: 4 for t in TASK_NAMES},
+                    test_episodes=12,
                     calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
                     alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.4),
     # The embedded default: one task, reduced counts and epochs; ~20 minutes on 2 cores.
-    "small": Preset(demos={t: 150 for t in TASK_NAMES}, policy_iters=2000, test_episodes=60,
+    "small": Preset(demos={t: 150 for t in TASK_NAMES}, policy_iters={t: 2000 for t in TASK_NAMES},
+                    test_episodes=60,
                     calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,
                     alpha=0.1, calibration_source="demonstrations"),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
-                    policy_iters=6000, test_episodes=200, calibration_episodes=100,
+                    # Bed bathing's validation loss still fell at 6000 iterations (23 % success)
+                    policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
+                                  "arm_manipulation": 6000},
+                    test_episodes=200, calibration_episodes=100,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
                     calibration_source="rollouts"),
 }
@@ -118,6 +129,16 @@ class Stage:
         if self.done():
             log(f"{self.name}: up to date, skipped")
             return
+        if self.record.exists():
+            # finished before with other parameters: start over (an interrupted run has no
+            # record, and keeps its outputs to resume from)
+            log(f"{self.name}: parameters changed, removing its old outputs")
+            self.record.unlink()
+            for output in self.outputs:
+                if output.is_dir():
+                    shutil.rmtree(output)
+                elif output.exists():
+                    output.unlink()
         log(f"{self.name}: running")
         started = time.perf_counter()
         fn()
@@ -127,27 +148,25 @@ class Stage:
         log(f"{self.name}: done in {time.perf_counter() - started:.0f} s")
 
 
-def prepare_task(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
-    from policystop.calibrate import calibrate_bundle
+def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
     from policystop.collect import collect
     from policystop.data import EpisodeStore
-    from policystop.detectors import Trajectory, make_detector, split_train_val
     from policystop.policy.config import PolicyConfig
     from policystop.policy.rollout import rollout
     from policystop.policy.train import train
 
     task = paths.task
-    n_demos = preset.demos[task]
+    n_demos, iters = preset.demos[task], preset.policy_iters[task]
     Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0}, [paths.demos]).run(
         lambda: collect(task, n_demos, paths.demos, seed_start=0, workers=workers))
 
     def train_policy() -> None:
         store = EpisodeStore(paths.demos)
         episodes = [{"state": e.state, "action": e.action} for e in store]
-        config = PolicyConfig(num_iters=preset.policy_iters, seed=seed, task=task)
+        config = PolicyConfig(num_iters=iters, seed=seed, task=task)
         train(episodes, config, paths.policy, resume=True, source={"data": str(paths.demos)})
 
-    Stage(paths, "train-policy", {"iters": preset.policy_iters, "seed": seed, "demos": n_demos},
+    Stage(paths, "train-policy", {"iters": iters, "seed": seed, "demos": n_demos},
           [paths.policy]).run(train_policy)
 
     rollouts = [("rollout-test", paths.test, preset.test_episodes, TEST_SEED_START)]
@@ -155,10 +174,17 @@ def prepare_task(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> N
         rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
                          CALIBRATION_SEED_START))
     for name, out, n, start in rollouts:
-        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": preset.policy_iters},
+        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": iters},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
 
+
+def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int) -> None:
+    from policystop.calibrate import calibrate_bundle
+    from policystop.data import EpisodeStore
+    from policystop.detectors import Trajectory, make_detector, split_train_val
+
+    task, n_demos = paths.task, preset.demos[paths.task]
     demos = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.demos)]
     if preset.calibration_source == "demonstrations":
         demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
@@ -178,7 +204,11 @@ def prepare_task(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> N
                                           "alpha": preset.alpha, "demos": n_demos,
                                           "calibration": [preset.calibration_source,
                                                           preset.calibration_episodes,
-                                                          preset.calibration_holdout]},
+                                                          preset.calibration_holdout],
+                                          # thresholds from policy rollouts follow the policy
+                                          "policy_iters": (preset.policy_iters[task]
+                                                           if preset.calibration_source == "rollouts"
+                                                           else None)},
               [paths.bundle(kind)]).run(fit_and_export)
 
 
@@ -207,6 +237,51 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
     write_deployment(rows, task_report)
     demonstration_figure(paths, preset, server, task_report, token)
     return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows]}
+
+
+def write_policy_report(paths: TaskPaths, out: Path, seed: int) -> str:
+    """The policy's outcomes on the test set and its cost; returns the Markdown it wrote."""
+    import torch
+
+    from policystop.policy.benchmark import summarize_test_set, time_env_rollout, time_policy_call
+    from policystop.policy.diffusion import DiffusionPolicy
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one policy on one core, as a rollout worker runs it
+    try:
+        policy = DiffusionPolicy.from_checkpoint(paths.policy)
+        call = time_policy_call(policy, 50, seed)
+        episode = time_env_rollout(policy, paths.task, seed)
+    finally:
+        torch.set_num_threads(threads)
+    report = {"task": paths.task, "test": summarize_test_set(paths.test), "policy_call": call,
+              "episode": episode, "config": {"down_dims": list(policy.config.down_dims),
+                                             "inference_steps": policy.config.num_inference_steps}}
+    if paths.calibration.exists():
+        report["calibration"] = summarize_test_set(paths.calibration)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policy.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    t = report["test"]
+    lines = [f"# Policy on {paths.task}", "",
+             f"Test set: {t['episodes']} rollouts, success rate {100 * t['success_rate']:.1f} %, "
+             f"{t['failures']} failures, {t['unsafe']} unsafe ({t['unsafe_among_failures']} of them "
+             f"failures), mean length {t['mean_length']:.1f}.", "",
+             "| outcome | episodes |", "|---|---|"]
+    lines += [f"| {kind} | {n} |" for kind, n in t["outcome_kinds"].items()]
+    lines += ["", "| safety limit exceeded | episodes |", "|---|---|"]
+    lines += [f"| {name} | {n} |" for name, n in t["safety_limits_exceeded"].items()]
+    if "calibration" in report:
+        c = report["calibration"]
+        lines += ["", f"Calibration set: {c['episodes']} rollouts, success rate "
+                      f"{100 * c['success_rate']:.1f} %."]
+    lines += ["", f"One policy call ({report['config']['inference_steps']} DDIM steps, UNet "
+                  f"{report['config']['down_dims']}, 1 thread): median {call['median_ms']:.1f} ms, "
+                  f"p90 {call['p90_ms']:.1f} ms. A simulated episode (seed {seed}): "
+                  f"{episode['episode_length']} steps in {episode['episode_s']:.2f} s, "
+                  f"{episode['per_200_steps_s']:.2f} s per 200 steps.", ""]
+    text = "\n".join(lines)
+    (out / "policy.md").write_text(text)
+    return text
 
 
 def bundle_hash(bundle: Path) -> str:
@@ -322,8 +397,10 @@ def versions() -> dict:
                                 cwd=Path(__file__).parent).stdout.strip()
     except OSError:
         commit = ""
+    # an installed copy (the client image) has no checkout: its build records the commit
+    commit = commit or os.environ.get("POLICYSTOP_GIT_COMMIT", "")
     return {"python": platform.python_version(), "torch": torch.__version__, "git_commit": commit,
-            "machine": platform.machine(), "processor_count": __import__("os").cpu_count()}
+            "machine": platform.machine(), "processor_count": os.cpu_count()}
 
 
 def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages: str, seed: int,
@@ -335,9 +412,17 @@ def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages:
     models = workdir / "models"
     all_paths = [TaskPaths(workdir / t, models, t) for t in tasks]
     started = time.perf_counter()
+    if stages in ("all", "prepare", "policy"):
+        for paths in all_paths:
+            prepare_policy(paths, preset, seed, workers)
+    if stages == "policy":
+        for paths in all_paths:
+            print(write_policy_report(paths, report / paths.task, seed))
+        log(f"policy stages done in {time.perf_counter() - started:.0f} s")
+        return 0
     if stages in ("all", "prepare"):
         for paths in all_paths:
-            prepare_task(paths, preset, seed, workers)
+            prepare_detectors(paths, preset, seed)
     if stages == "prepare":
         log(f"prepare done in {time.perf_counter() - started:.0f} s; bundles in {models}")
         return 0
@@ -403,7 +488,7 @@ def register(subparsers) -> None:
     p.add_argument("--tasks", default="feeding", help=f"'all' or a comma list of {','.join(TASK_NAMES)}")
     p.add_argument("--workdir", default="runs/benchmark", type=Path)
     p.add_argument("--report", default="report", type=Path)
-    p.add_argument("--stages", choices=("all", "prepare", "evaluate"), default="all")
+    p.add_argument("--stages", choices=("all", "policy", "prepare", "evaluate"), default="all")
     p.add_argument("--server", help="HOST:PORT of a running server (default: start one)")
     p.add_argument("--server-bin", help="policystop-server binary (default: the repository build)")
     p.add_argument("--token-file", help="bearer token for a server that requires one")

@@ -81,6 +81,15 @@ class PolicyStopError(Exception):
     def from_rpc_error(cls, error: grpc.RpcError, rpc: str) -> "PolicyStopError":
         return cls(_rpc_error_code(error), _rpc_error_details(error), rpc=rpc)
 
+    def __reduce__(self):
+        # Exceptions pickle as cls(*args) by default, which this signature refuses; a worker
+        # process's error must reach its parent intact (a multiprocessing pool hangs otherwise).
+        return _rebuild_error, (type(self), self.code, self.details, self.rpc)
+
+
+def _rebuild_error(cls: type, code: grpc.StatusCode, details: str, rpc: str) -> PolicyStopError:
+    return cls(code, details, rpc=rpc)
+
 
 class SessionOpenError(PolicyStopError):
     """The server refused to open a StopCheck session (NOT_FOUND, ALREADY_EXISTS, ...)."""

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from policystop.data import Episode, EpisodeStore, EpisodeWriter
 from policystop.envs.registry import MAX_EPISODE_STEPS, TASKS, make_env
+from policystop.progress import progress_bar
 
 GENERATOR = "scripted-demonstrator"
 
@@ -79,7 +79,7 @@ def collect(task: str, episodes: int, out: str | Path, seed_start: int = 0, work
     context = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     with EpisodeWriter(out, attrs=attrs, flush_every=16) as writer, \
             context.Pool(workers, initializer=_init_worker, initargs=(task,)) as pool, \
-            tqdm(total=episodes, initial=min(kept, episodes), disable=not progress,
+            progress_bar(total=episodes, initial=min(kept, episodes), disable=not progress,
                  desc=f"collect {task}", unit="demo") as bar:
         while kept < episodes and attempted < max_seeds:
             # Small batches keep the workers busy without running far past the target.
@@ -93,7 +93,7 @@ def collect(task: str, episodes: int, out: str | Path, seed_start: int = 0, work
                                           meta={"seed": episode_seed, "success": True}))
                     kept += 1
                     bar.update(1)
-                bar.set_postfix(success_rate=f"{(kept - kept_before) / attempted:.2f}")
+                bar.set_postfix(success_rate=f"{(kept - kept_before) / attempted:.2f}", refresh=False)
         writer.update_attrs({"next_seed": seed})
     return CollectReport(task=task, kept=kept, attempted=attempted,
                          seconds=time.perf_counter() - started, next_seed=seed)

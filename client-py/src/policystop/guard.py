@@ -9,10 +9,16 @@ episode keeps running to the step limit so that what happens after the halt is r
 Because the env and the policy's sampling are both seeded by the episode seed, a guarded episode
 is identical to the unguarded rollout of the same seed up to its stop step; the deployment table
 compares the two.
+
+Episode ids are `<robot>/<tag>-<seed>`: the server allows one open session per id, so robots
+sharing a server must differ in `robot` (`POLICYSTOP_ROBOT_ID`, default the host name, which is
+the container's own in Docker compose).
 """
 
 from __future__ import annotations
 
+import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +35,11 @@ from policystop.policy.rollout import env_id_of, record_seeds
 from policystop.policy.runner import PolicyController
 
 HOLD = np.zeros(7, dtype=np.float32)
+
+
+def robot_id() -> str:
+    """This controller's name in episode ids (`POLICYSTOP_ROBOT_ID`, else the host name)."""
+    return os.environ.get("POLICYSTOP_ROBOT_ID") or socket.gethostname()
 
 
 @dataclass(frozen=True)
@@ -62,7 +73,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     stop_step: int | None = None
     fail_closed = False
     success_step: int | None = None
-    with client.open_session(detector, f"{episode_tag}-{seed}",
+    with client.open_session(detector, f"{robot_id()}/{episode_tag}-{seed}",
                              labels={"seed": str(seed)}) as session:
         for t in range(MAX_EPISODE_STEPS):
             if frames_at is not None and t in frames_at:

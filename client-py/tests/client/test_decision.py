@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import grpc
 import numpy as np
 import pytest
 
 from policystop.client import (CalibrationInfo, Decision, DetectorInfo, FailClosedCause,
-                               ProtocolError, StepLedger, StopReason, as_float_vector,
+                               PolicyStopError, ProtocolError, SessionOpenError, StepLedger,
+                               StopReason, as_float_vector,
                                decision_from_proto, episode_arrays, episode_to_proto,
                                fail_closed_decision)
 from policystop.v1 import policystop_pb2 as pb
@@ -150,3 +152,13 @@ def test_detector_info_from_proto():
     assert converted.aggregation == "instantaneous"
     assert converted.calibration == CalibrationInfo("m", 0.05, 9, "rollouts", (1.0, 2.0))
     assert isinstance(converted, DetectorInfo) and not isinstance(converted, Decision)
+
+
+@pytest.mark.parametrize("cls", [PolicyStopError, SessionOpenError])
+def test_errors_cross_process_boundaries_intact(cls):
+    """A worker process's error reaches its parent (an unpicklable one hangs a multiprocessing
+    pool: its result thread dies)."""
+    error = cls(grpc.StatusCode.ALREADY_EXISTS, "episode `a/guarded-1` is already open", rpc="StopCheck")
+    copy = pickle.loads(pickle.dumps(error))
+    assert type(copy) is cls
+    assert (copy.code, copy.details, copy.rpc, str(copy)) == (error.code, error.details, error.rpc, str(error))

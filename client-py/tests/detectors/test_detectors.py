@@ -8,7 +8,7 @@ from synthetic_episodes import ACT_DIM, OBS_DIM, episodes
 
 from policystop.bundle import aggregate, load_bundle
 from policystop.detectors import KINDS, MAX_HORIZON, make_detector, score_episodes
-from policystop.detectors.common import pad_episodes
+from policystop.detectors.common import MaskedSequenceScorer, pad_episodes
 from policystop.detectors.wm_mvt_flow import WMMVTFlowConfig, draw_prefix_lengths
 from policystop.metrics import auroc
 
@@ -59,6 +59,19 @@ def test_exported_module_matches_training_module(bundles, trained, kind, batch, 
     torch.testing.assert_close(exported, eager, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(last, exported[torch.arange(batch), lengths - 1],
                                rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3, 4, 5, 9, 198, 200])
+def test_cnn_one_pass_scores_equal_a_masked_pass_per_prefix(trained, steps):
+    """The decomposed CNN scorer against the definition: one masked 200-step copy per prefix."""
+    scorer = trained["cnn_ensemble"].module
+    reference = MaskedSequenceScorer(scorer.scaler, scorer.model, MAX_HORIZON, even_channels=False)
+    obs, act, lengths = random_batch(3, steps, seed=steps)
+    with torch.no_grad():
+        expected = reference(obs, act, lengths)
+        torch.testing.assert_close(scorer(obs, act, lengths), expected, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(scorer.score_last(obs, act, lengths),
+                                   reference.score_last(obs, act, lengths), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("kind", KINDS)

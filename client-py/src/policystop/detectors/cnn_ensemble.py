@@ -7,6 +7,12 @@ Linear(15*200, 2*obs). Trained on every prefix of every demonstration with the G
 Raw score of prefix 0..t = std across members of the predicted next-state mean (from the whole
 prefix), averaged over dims; the server aggregates with a running max. The five members run as
 one grouped convolution; each draws its own minibatches.
+
+Scoring is exact but not a masked pass per prefix (`CNNPrefixScorer`): the two k=3 convolutions
+give every conv feature a reach of ±2 steps and the head is linear, so for a prefix of length k
+the features at p <= k-3 are those of the whole episode, those at p >= k+2 those of an all-masked
+input, and only the four in between need the prefix's own window. All prefixes of an episode then
+cost one convolution pass plus four positions each, instead of 200 positions each.
 """
 
 from __future__ import annotations
@@ -17,9 +23,9 @@ import torch
 from torch import nn
 
 from policystop.detectors.base import Detector, DetectorConfig
-from policystop.detectors.common import (BestOnValidation, FeatureScaler, MaskedSequenceScorer,
-                                         Trajectory, adamw, episode_signals, gaussian_nll,
-                                         keep_prefix, scaled_epochs, seed_everything, soft_bound)
+from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
+                                         episode_signals, gaussian_nll, keep_prefix,
+                                         masked_signals, scaled_epochs, seed_everything, soft_bound)
 from policystop.detectors.mlp_ensemble import EnsembleLinear
 
 
@@ -53,14 +59,19 @@ class CNNEnsemble(nn.Module):
         self.head = EnsembleLinear(members, conv_channels * horizon, 2 * state_dim)
         self.log_var_low, self.log_var_high = log_var_bounds
 
+    def normalize(self, h: torch.Tensor) -> torch.Tensor:
+        """conv1 output [N, M*C, L] -> conv2 input: per-member LayerNorm, affine, GELU."""
+        n, steps = h.shape[0], h.shape[2]
+        h = h.reshape(n, self.members, self.channels, steps)
+        h = nn.functional.layer_norm(h.transpose(2, 3), [self.channels]).transpose(2, 3)
+        h = nn.functional.gelu(h * self.norm_weight + self.norm_bias)
+        return h.reshape(n, self.members * self.channels, steps)
+
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x [N, M, C, H] (each member its own sequence) -> mean, log_var [M, N, state_dim]."""
         n, horizon = x.shape[0], x.shape[3]
-        h = self.conv1(x.reshape(n, self.members * self.channels, horizon))
-        h = h.reshape(n, self.members, self.channels, horizon)
-        h = nn.functional.layer_norm(h.transpose(2, 3), [self.channels]).transpose(2, 3)
-        h = nn.functional.gelu(h * self.norm_weight + self.norm_bias)
-        h = self.dropout(nn.functional.gelu(self.conv2(h.reshape(n, -1, horizon))))
+        h = self.normalize(self.conv1(x.reshape(n, self.members * self.channels, horizon)))
+        h = self.dropout(nn.functional.gelu(self.conv2(h)))
         out = self.head(h.reshape(n, self.members, -1).transpose(0, 1))
         mean, log_var = out[..., :self.state_dim], out[..., self.state_dim:]
         return mean, soft_bound(log_var, self.log_var_low, self.log_var_high)
@@ -69,6 +80,102 @@ class CNNEnsemble(nn.Module):
         """Masked prefixes [N, C, H] -> member disagreement on the next state [N]."""
         mean, _ = self.predict(x.unsqueeze(1).expand(-1, self.members, -1, -1))
         return mean.std(dim=0).mean(dim=1)
+
+
+class CNNPrefixScorer(nn.Module):
+    """The module contract for a trained `CNNEnsemble`. `score_last` is the definition (one masked
+    200-step pass); `forward` equals one such pass per prefix but is computed by decomposition
+    (module docstring): head output of prefix k = bias + whole-episode terms at p <= k-3 +
+    all-masked terms at p >= k+2 + the terms of the four window positions k-2..k+1, computed
+    from the prefix's last four steps."""
+
+    def __init__(self, scaler: FeatureScaler, model: CNNEnsemble, horizon: int):
+        super().__init__()
+        self.scaler = scaler
+        self.model = model.eval()
+        self.horizon = horizon
+        self.members, self.state_dim = model.members, model.state_dim
+        self.features = model.conv2.out_channels // model.members
+        with torch.no_grad():  # all-masked tail: suffix sums of its head terms, [H+1, M, O]
+            masked = torch.zeros(1, model.channels, horizon)
+            terms = self.head_terms(self.conv_features(masked))[0]
+            tail = terms.flip(0).cumsum(0).flip(0)
+            self.register_buffer("masked_tail", torch.cat([tail, torch.zeros_like(tail[:1])]))
+
+    def conv_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Masked signals [N, C, L] -> conv features [N, M, F, L] (zero-padded 'same' convs)."""
+        m = self.model
+        h = m.normalize(m.conv1(x.repeat(1, self.members, 1)))
+        h = nn.functional.gelu(m.conv2(h))
+        return h.reshape(x.shape[0], self.members, self.features, x.shape[2])
+
+    def head_weight(self) -> torch.Tensor:
+        """The head's weight as [H, M, F, O] (its flattened input is feature-major)."""
+        weight = self.model.head.weight.reshape(self.members, self.features, self.horizon, -1)
+        return weight.permute(2, 0, 1, 3).contiguous()
+
+    def head_terms(self, h: torch.Tensor) -> torch.Tensor:
+        """Conv features [N, M, F, L] (positions 0..L-1) -> each position's head term [N, L, M, O].
+        A broadcast product, not einsum: that would be a thousand tiny matmuls on the CPU."""
+        steps = h.shape[3]
+        weight = self.head_weight()[:steps]
+        return (h.permute(0, 3, 1, 2)[..., None] * weight[None]).sum(dim=3)
+
+    def window_features(self, last: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Conv features at positions k-2..k+1 of prefixes of lengths k [P], from their last four
+        steps `last` [P, C, 4] (zeros before step 0) -> [P, M, F, 4]. The convs run unpadded on
+        [last, 0, 0, 0, 0]; conv2's input is zeroed outside 0..H-1 as its padding would be."""
+        m = self.model
+        x = nn.functional.pad(last, (0, 4)).repeat(1, self.members, 1)
+        h = m.normalize(nn.functional.conv1d(x, m.conv1.weight, m.conv1.bias, groups=self.members))
+        position = k[:, None] - 3 + torch.arange(6, device=k.device)[None, :]
+        inside = (position >= 0) & (position < self.horizon)
+        h = h * inside[:, None, :].to(h.dtype)
+        h = nn.functional.gelu(nn.functional.conv1d(h, m.conv2.weight, m.conv2.bias,
+                                                    groups=self.members))
+        return h.reshape(last.shape[0], self.members, self.features, 4)
+
+    def window_terms(self, h: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Window features [B, T, M, F, 4] of the prefixes of lengths k = 1..T -> summed head terms
+        [B, T, M, O] of the in-range window positions."""
+        weight = self.head_weight()
+        total = torch.zeros(h.shape[0], h.shape[1], self.members, weight.shape[3], dtype=h.dtype)
+        for j in range(4):
+            position = k - 2 + j
+            inside = ((position >= 0) & (position < self.horizon)).to(h.dtype)
+            w = weight.index_select(0, position.clamp(0, self.horizon - 1)) * inside[:, None, None, None]
+            total = total + (h[..., j, None] * w[None]).sum(dim=3)
+        return total
+
+    def disagreement(self, out: torch.Tensor) -> torch.Tensor:
+        """Head outputs [..., M, O] -> std across members of the mean, averaged over dims."""
+        return out[..., :self.state_dim].std(dim=-2).mean(dim=-1)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        steps = obs.shape[1]
+        obs_n, act_n = self.scaler(obs, act)
+        x = masked_signals(obs_n, act_n, lengths, steps, even_channels=False)  # [B, C, T]
+        # prefix k = t+1 of the episode's masked signals; past an episode's end that is its own
+        # masked input again, so the ignored outputs repeat the last prefix's score
+        k = torch.arange(1, steps + 1, device=obs.device)
+        terms = self.head_terms(self.conv_features(x))  # [B, T, M, O]
+        whole = torch.cat([torch.zeros_like(terms[:, :1]), terms.cumsum(1)], dim=1)  # [B, T+1, M, O]
+        before = whole.index_select(1, (k - 2).clamp(0, steps))
+        after = self.masked_tail.index_select(0, (k + 2).clamp(0, self.horizon))[None]
+        last = nn.functional.pad(x, (4, 0)).unfold(2, 4, 1)[:, :, 1:steps + 1]  # [B, C, T, 4]
+        window = self.window_features(last.transpose(1, 2).reshape(-1, x.shape[1], 4),
+                                      k.repeat(obs.shape[0]))
+        window = window.reshape(obs.shape[0], steps, self.members, self.features, 4)
+        out = self.model.head.bias[:, 0] + before + after + self.window_terms(window, k)
+        return self.disagreement(out)
+
+    @torch.jit.export
+    def score_last(self, obs: torch.Tensor, act: torch.Tensor,
+                   lengths: torch.Tensor) -> torch.Tensor:
+        # one prefix: its masked 200-step pass is already the cheapest way (fewest ops)
+        obs_n, act_n = self.scaler(obs, act)
+        x = masked_signals(obs_n, act_n, lengths, self.horizon, even_channels=False)
+        return self.model(x)
 
 
 def every_prefix(lengths: torch.Tensor) -> torch.Tensor:
@@ -132,4 +239,4 @@ class CNNEnsembleDetector(Detector):
                 best.update(epoch, total / len(val_pairs))
         best.restore()
         self.training_info.update(best_epoch=best.best_epoch, best_val_loss=best.best_loss)
-        return MaskedSequenceScorer(scaler, model.eval(), cfg.horizon, even_channels=False)
+        return CNNPrefixScorer(scaler, model.eval(), cfg.horizon)

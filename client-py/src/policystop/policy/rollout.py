@@ -15,10 +15,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from policystop.data import Episode, EpisodeWriter
 from policystop.envs import INFO_KEYS, TASKS
+from policystop.progress import progress_bar
 
 from .diffusion import DiffusionPolicy, load_checkpoint
 from .labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, failure_label, unsafe_label
@@ -139,13 +139,13 @@ def record_seeds(seeds: list[int], start_worker, initargs: tuple, run_seed, out_
     with EpisodeWriter(out_path, mode="w", attrs=attrs) as writer:
         if workers <= 1:
             start_worker(*initargs)
-            for seed in tqdm(seeds, **bar):
+            for seed in progress_bar(seeds, **bar):
                 recorded.append(run_seed(seed))
                 writer.append(recorded[-1])
         else:
             # spawn: a fresh interpreter per worker, no forked pybullet or torch thread state.
             with multiprocessing.get_context("spawn").Pool(workers, start_worker, initargs) as pool:
-                for episode in tqdm(pool.imap(run_seed, seeds), **bar):
+                for episode in progress_bar(pool.imap(run_seed, seeds), **bar):
                     recorded.append(episode)
                     writer.append(episode)
     return recorded

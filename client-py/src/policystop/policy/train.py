@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
+
+from policystop.progress import progress_bar
 
 from .config import PolicyConfig
 from .diffusion import CHECKPOINT_FORMAT, DiffusionPolicy, load_checkpoint
@@ -172,7 +173,7 @@ def train(
     running_loss, running_count = 0.0, 0
     started = time.perf_counter()
     end_iteration = config.num_iters if stop_after is None else min(config.num_iters, start_iteration + stop_after)
-    bar = tqdm(range(start_iteration, end_iteration), initial=start_iteration, total=config.num_iters,
+    bar = progress_bar(range(start_iteration, end_iteration), initial=start_iteration, total=config.num_iters,
                desc="train-policy", disable=not progress, dynamic_ncols=True, mininterval=1.0)
     for iteration in bar:
         obs, actions = train_windows.sample(config.batch_size, generator)
@@ -186,7 +187,7 @@ def train(
         running_count += 1
         done = iteration + 1
         if done % 50 == 0:
-            bar.set_postfix(loss=f"{running_loss / running_count:.4f}")
+            bar.set_postfix(loss=f"{running_loss / running_count:.4f}", refresh=False)
         if done % config.eval_every == 0 or done == config.num_iters:
             record = {
                 "iteration": done,
