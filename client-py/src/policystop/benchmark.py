@@ -29,7 +29,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -54,6 +54,8 @@ class Preset:
     calibration_source: str
     # Share of the demonstrations held out for calibration in the offline mode.
     calibration_holdout: float = 0.2
+    # PolicyConfig fields that differ from the defaults, per task.
+    policy_overrides: dict[str, dict] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
 
 
@@ -71,9 +73,11 @@ PRESETS = {
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
-                    # Bed bathing's validation loss still fell at 6000 iterations (23 % success)
-                    policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
-                                  "arm_manipulation": 6000},
+                    policy_iters={t: 6000 for t in TASK_NAMES},
+                    # executing 8 of 16 planned actions open loop, scratch itch policies never
+                    # succeeded (0 of 200): its scratches need the contact feedback of every
+                    # 0.2 s (the study's Feeding policy also executed 2 actions per call)
+                    policy_overrides={"scratch_itch": {"n_action_steps": 2}},
                     test_episodes=200, calibration_episodes=100,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
                     calibration_source="rollouts"),
@@ -148,6 +152,12 @@ class Stage:
         log(f"{self.name}: done in {time.perf_counter() - started:.0f} s")
 
 
+def policy_identity(preset: Preset, task: str) -> dict:
+    """What the task's policy is trained with (stage parameters: what depends on it reruns)."""
+    overrides = preset.policy_overrides.get(task, {})
+    return {"iters": preset.policy_iters[task], **({"config": overrides} if overrides else {})}
+
+
 def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
     from policystop.collect import collect
     from policystop.data import EpisodeStore
@@ -157,16 +167,17 @@ def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) ->
 
     task = paths.task
     n_demos, iters = preset.demos[task], preset.policy_iters[task]
+    overrides = preset.policy_overrides.get(task, {})
     Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0}, [paths.demos]).run(
         lambda: collect(task, n_demos, paths.demos, seed_start=0, workers=workers))
 
     def train_policy() -> None:
         store = EpisodeStore(paths.demos)
         episodes = [{"state": e.state, "action": e.action} for e in store]
-        config = PolicyConfig(num_iters=iters, seed=seed, task=task)
+        config = PolicyConfig(num_iters=iters, seed=seed, task=task, **overrides)
         train(episodes, config, paths.policy, resume=True, source={"data": str(paths.demos)})
 
-    Stage(paths, "train-policy", {"iters": iters, "seed": seed, "demos": n_demos},
+    Stage(paths, "train-policy", {**policy_identity(preset, task), "seed": seed, "demos": n_demos},
           [paths.policy]).run(train_policy)
 
     rollouts = [("rollout-test", paths.test, preset.test_episodes, TEST_SEED_START)]
@@ -174,7 +185,8 @@ def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) ->
         rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
                          CALIBRATION_SEED_START))
     for name, out, n, start in rollouts:
-        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": iters},
+        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": iters,
+                            **({"policy_config": overrides} if overrides else {})},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
 
@@ -206,9 +218,9 @@ def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int) -> None:
                                                           preset.calibration_episodes,
                                                           preset.calibration_holdout],
                                           # thresholds from policy rollouts follow the policy
-                                          "policy_iters": (preset.policy_iters[task]
-                                                           if preset.calibration_source == "rollouts"
-                                                           else None)},
+                                          "policy": (policy_identity(preset, task)
+                                                     if preset.calibration_source == "rollouts"
+                                                     else None)},
               [paths.bundle(kind)]).run(fit_and_export)
 
 
