@@ -74,9 +74,9 @@ PRESETS = {
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
                     policy_iters={t: 6000 for t in TASK_NAMES},
-                    # executing 8 of 16 planned actions open loop, scratch itch policies never
-                    # succeeded (0 of 200): its scratches need the contact feedback of every
-                    # 0.2 s (the study's Feeding policy also executed 2 actions per call)
+                    # scratch itch executing 8 planned actions per call: 0 of 200 test rollouts
+                    # succeeded; executing 2 (closer to contact feedback; the study's Feeding
+                    # policy also executed 2): 9 of 200, 65 more stalled near the goal
                     policy_overrides={"scratch_itch": {"n_action_steps": 2}},
                     test_episodes=200, calibration_episodes=100,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
