@@ -185,8 +185,8 @@ def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) ->
         rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
                          CALIBRATION_SEED_START))
     for name, out, n, start in rollouts:
-        Stage(paths, name, {"episodes": n, "seed_start": start, "policy_iters": iters,
-                            **({"policy_config": overrides} if overrides else {})},
+        Stage(paths, name, {"episodes": n, "seed_start": start,
+                            "policy": policy_identity(preset, task)},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
 

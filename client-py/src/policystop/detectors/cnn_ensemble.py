@@ -98,7 +98,7 @@ class CNNPrefixScorer(nn.Module):
         self.features = model.conv2.out_channels // model.members
         with torch.no_grad():  # all-masked tail: suffix sums of its head terms, [H+1, M, O]
             masked = torch.zeros(1, model.channels, horizon)
-            terms = self.head_terms(self.conv_features(masked))[0]
+            terms = self.head_terms(self.conv_features(masked), self.head_weight())[0]
             tail = terms.flip(0).cumsum(0).flip(0)
             self.register_buffer("masked_tail", torch.cat([tail, torch.zeros_like(tail[:1])]))
 
@@ -114,12 +114,10 @@ class CNNPrefixScorer(nn.Module):
         weight = self.model.head.weight.reshape(self.members, self.features, self.horizon, -1)
         return weight.permute(2, 0, 1, 3).contiguous()
 
-    def head_terms(self, h: torch.Tensor) -> torch.Tensor:
+    def head_terms(self, h: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """Conv features [N, M, F, L] (positions 0..L-1) -> each position's head term [N, L, M, O].
         A broadcast product, not einsum: that would be a thousand tiny matmuls on the CPU."""
-        steps = h.shape[3]
-        weight = self.head_weight()[:steps]
-        return (h.permute(0, 3, 1, 2)[..., None] * weight[None]).sum(dim=3)
+        return (h.permute(0, 3, 1, 2)[..., None] * weight[None, :h.shape[3]]).sum(dim=3)
 
     def window_features(self, last: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Conv features at positions k-2..k+1 of prefixes of lengths k [P], from their last four
@@ -135,10 +133,9 @@ class CNNPrefixScorer(nn.Module):
                                                     groups=self.members))
         return h.reshape(last.shape[0], self.members, self.features, 4)
 
-    def window_terms(self, h: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    def window_terms(self, h: torch.Tensor, k: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """Window features [B, T, M, F, 4] of the prefixes of lengths k = 1..T -> summed head terms
         [B, T, M, O] of the in-range window positions."""
-        weight = self.head_weight()
         total = torch.zeros(h.shape[0], h.shape[1], self.members, weight.shape[3], dtype=h.dtype)
         for j in range(4):
             position = k - 2 + j
@@ -158,7 +155,8 @@ class CNNPrefixScorer(nn.Module):
         # prefix k = t+1 of the episode's masked signals; past an episode's end that is its own
         # masked input again, so the ignored outputs repeat the last prefix's score
         k = torch.arange(1, steps + 1, device=obs.device)
-        terms = self.head_terms(self.conv_features(x))  # [B, T, M, O]
+        weight = self.head_weight()  # one copy per call, shared by both sets of terms
+        terms = self.head_terms(self.conv_features(x), weight)  # [B, T, M, O]
         whole = torch.cat([torch.zeros_like(terms[:, :1]), terms.cumsum(1)], dim=1)  # [B, T+1, M, O]
         before = whole.index_select(1, (k - 2).clamp(0, steps))
         after = self.masked_tail.index_select(0, (k + 2).clamp(0, self.horizon))[None]
@@ -166,7 +164,7 @@ class CNNPrefixScorer(nn.Module):
         window = self.window_features(last.transpose(1, 2).reshape(-1, x.shape[1], 4),
                                       k.repeat(obs.shape[0]))
         window = window.reshape(obs.shape[0], steps, self.members, self.features, 4)
-        out = self.model.head.bias[:, 0] + before + after + self.window_terms(window, k)
+        out = self.model.head.bias[:, 0] + before + after + self.window_terms(window, k, weight)
         return self.disagreement(out)
 
     @torch.jit.export
