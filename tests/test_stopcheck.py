@@ -191,3 +191,68 @@ def test_open_against_no_server_raises_unavailable():
             with pytest.raises(SessionOpenError) as raised:
                 client.open_session(mb.RUNMAX, "nobody-listens")
     assert raised.value.code == grpc.StatusCode.UNAVAILABLE
+
+
+class SlowHandshakeProxy:
+    """A TCP proxy that holds back the server's first bytes (its HTTP/2 SETTINGS) on every new
+    connection for `delay_s`, as a loaded server or host does."""
+
+    def __init__(self, upstream: str, delay_s: float):
+        host, port = upstream.rsplit(":", 1)
+        self.upstream = (host, int(port))
+        self.delay_s = delay_s
+        self.connections = 0
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.target = f"127.0.0.1:{self._listener.getsockname()[1]}"
+        self._sockets: list[socket.socket] = [self._listener]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                downstream, _ = self._listener.accept()
+            except OSError:
+                return
+            self.connections += 1
+            upstream = socket.create_connection(self.upstream)
+            self._sockets += [downstream, upstream]
+            threading.Thread(target=self._pipe, args=(downstream, upstream, 0.0),
+                             daemon=True).start()
+            threading.Thread(target=self._pipe, args=(upstream, downstream, self.delay_s),
+                             daemon=True).start()
+
+    @staticmethod
+    def _pipe(source: socket.socket, sink: socket.socket, first_delay_s: float) -> None:
+        delay = first_delay_s
+        try:
+            while data := source.recv(65536):
+                time.sleep(delay)
+                delay = 0.0
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (source, sink):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        for s in self._sockets:
+            s.close()
+
+
+def test_open_waits_out_a_slow_connection_handshake(server, fixtures, episode_id):
+    # The CI failure this guards against: under load a fresh worker's first connection took
+    # longer than the 100 ms gRPC then allowed for the handshake, and opening failed UNAVAILABLE.
+    proxy = SlowHandshakeProxy(server.target, delay_s=0.8)
+    obs, act = mb.normal_episode(fixtures.statistics, seed=5, length=3)
+    try:
+        with StopCheckClient(proxy.target) as client:
+            with client.open_session(mb.RUNMAX, episode_id) as session:
+                decisions = run_episode(session, obs, act)
+    finally:
+        proxy.close()
+    assert [d.accepted for d in decisions] == [True] * 3
+    assert proxy.connections == 1, "the first connection attempt should have been given time"

@@ -892,11 +892,14 @@ class Session:
 # --------------------------------------------------------------------------------------------
 
 # The channel's own reconnect backoff (gRPC's default grows to 120 s): a monitor whose server came
-# back must notice within about a second. Options passed by the caller win.
+# back must notice within about a second. gRPC reads `min_reconnect_backoff_ms` as the time a
+# connection attempt gets to finish its handshake (not as a backoff): a loaded server or host can
+# take well over 100 ms to send its SETTINGS frame, so it gets the open deadline's 5 s. Options
+# passed by the caller win.
 DEFAULT_CHANNEL_OPTIONS = (
     ("grpc.initial_reconnect_backoff_ms", 100),
-    ("grpc.min_reconnect_backoff_ms", 100),
     ("grpc.max_reconnect_backoff_ms", 1000),
+    ("grpc.min_reconnect_backoff_ms", 5000),
 )
 
 
