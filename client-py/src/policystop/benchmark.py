@@ -73,10 +73,11 @@ PRESETS = {
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
-                    policy_iters={t: 6000 for t in TASK_NAMES},
-                    # scratch itch executing 8 planned actions per call: 0 of 200 test rollouts
-                    # succeeded; executing 2 (closer to contact feedback; the study's Feeding
-                    # policy also executed 2): 9 of 200, 65 more stalled near the goal
+                    # At 6000 iterations bed bathing's validation loss was still falling.
+                    policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
+                                  "arm_manipulation": 12000},
+                    # Scratch itch executes 2 planned actions per call (closer to contact
+                    # feedback; the study's Feeding policy also executed 2).
                     policy_overrides={"scratch_itch": {"n_action_steps": 2}},
                     test_episodes=200, calibration_episodes=100,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,

@@ -1,5 +1,11 @@
 """Scratch itch demonstrator: come down onto the itch along the skin normal, then rub back and
-forth along the forearm with a regulated, gentle force."""
+forth along the forearm with a regulated, gentle force.
+
+A stroke runs from one end of the scratch to the other over a few steps and turns where the tool
+arrives, so the rhythm follows from what the policy observes (the tool's offset from the itch and
+its motion over the observation history). A direction flip at every step instead is an
+oscillation at the action sequence's Nyquist rate, which a diffusion policy's temporal UNet
+smooths away: trained on such demonstrations it reached 0-4.5 % success."""
 
 from __future__ import annotations
 
@@ -10,11 +16,13 @@ from policystop.envs.scratch_itch import TIP_RADIUS, ScratchItchEnv
 from policystop.experts.base import Waypoint, WaypointExpert
 from policystop.experts.contact import PressRegulator
 
+STROKE_SPEED = 0.012  # m per step: a stroke takes 2-3 steps each way
+
 
 class ScratchItchExpert(WaypointExpert):
     def __init__(self, env: ScratchItchEnv, seed: int):
         super().__init__(env, seed)
-        self.amplitude = float(self.rng.uniform(0.011, 0.015))  # m either side of the itch
+        self.amplitude = float(self.rng.uniform(0.013, 0.017))  # m either side of the itch
         self.hover = float(self.rng.uniform(0.05, 0.09))
         self.regulator = PressRegulator(target_force=float(self.rng.uniform(2.0, 4.0)))
         self.phase = "above"
@@ -45,6 +53,13 @@ class ScratchItchExpert(WaypointExpert):
                 self.phase = "scratch"
             return waypoint
         depth = self.regulator.update(force)
-        self.direction = -self.direction
+        waypoint = self._stroke(depth)
+        if self.reached(waypoint):
+            self.direction = -self.direction
+            waypoint = self._stroke(depth)
+        return waypoint
+
+    def _stroke(self, depth: float) -> Waypoint:
         position, orientation = self._target(self.direction * self.amplitude, -depth)
-        return Waypoint(position, orientation, speed=0.04, tolerance=0.002, slow_radius=0.0)
+        return Waypoint(position, orientation, speed=STROKE_SPEED, tolerance=0.002,
+                        slow_radius=0.0)
