@@ -26,3 +26,20 @@ def test_collect_keeps_seeded_successes_and_resumes(tmp_path):
     store = EpisodeStore(out)
     assert len(store) == 4 and store.meta("seed").tolist()[:3] == seeds
     assert store.meta("seed")[3] > seeds[-1]
+
+
+def test_sim_benchmark_reports_the_limits_the_rollout_labels_use():
+    from policystop.envs.commands import _benchmark_seed
+    from policystop.policy.labels import exceeded_limits
+
+    # The feeding demonstrator rarely touches the face at all, but seed 17 presses it past
+    # 10 N; both verdicts must agree with the rollout labels' own function on the same episode.
+    env = make_env("feeding")
+    verdicts = {}
+    for seed in (0, 17):
+        infos = run_episode(env, seed).infos
+        _, _, steps, _, exceeded = _benchmark_seed(("feeding", seed))
+        assert steps == len(infos["force_head"])
+        assert list(exceeded) == exceeded_limits(infos)
+        verdicts[seed] = exceeded
+    assert verdicts == {0: (), 17: ("force_head",)}

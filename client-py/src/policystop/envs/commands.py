@@ -88,10 +88,12 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float]:
-    """Run one demonstration; returns (seed, success, steps, seconds spent in env.step)."""
+def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float, tuple[str, ...]]:
+    """Run one demonstration; returns (seed, success, steps, seconds spent in env.step, the
+    safety limits of the rollout labels that it exceeded)."""
     from policystop.experts import make_expert
     from policystop.experts.runner import expert_seed
+    from policystop.policy.labels import SAFETY_LIMITS
 
     task, seed = job
     env = _bench_envs.get(task)
@@ -103,6 +105,7 @@ def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float]:
     expert = make_expert(env, expert_seed(seed))
     expert.reset()
     step_seconds, steps, success, done = 0.0, 0, False, False
+    peaks = dict.fromkeys(SAFETY_LIMITS, 0.0)
     while not done:
         action = expert.act(observation)
         started = time.perf_counter()
@@ -111,7 +114,10 @@ def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float]:
         steps += 1
         success = success or info["success"]
         done = terminated or truncated
-    return seed, success, steps, step_seconds
+        for name in peaks:
+            peaks[name] = max(peaks[name], float(info[name]))
+    exceeded = tuple(name for name, limit in SAFETY_LIMITS.items() if peaks[name] > limit)
+    return seed, success, steps, step_seconds, exceeded
 
 
 _bench_envs: dict = {}
@@ -135,6 +141,10 @@ def _benchmark(args: argparse.Namespace) -> int:
             steps_per_second = sum(r[2] for r in results) / sum(r[3] for r in results)
             median = float(np.median([r[2] for r in successes])) if successes else float("nan")
             collect_1000 = wall / max(len(successes), 1) * 1000
+            # How often the demonstrator itself crosses the limits the rollouts are labelled by.
+            unsafe = sum(1 for r in results if r[4])
+            by_limit = {name: sum(name in r[4] for r in results) for name in
+                        sorted({name for r in results for name in r[4]})}
             checks = {
                 "success": rate >= TARGET_SUCCESS,
                 "steps/s": steps_per_second >= TARGET_STEPS_PER_SECOND,
@@ -147,4 +157,6 @@ def _benchmark(args: argparse.Namespace) -> int:
                   f"env {steps_per_second:6.0f} steps/s/core  median length {median:5.1f}  "
                   f"1000 demos ~{collect_1000 / 60:4.1f} min ({wall:.1f} s for "
                   f"{len(results)} seeds)  [{verdict}]")
+            print(f"{'':17s} unsafe by the rollout labels' limits {unsafe}/{len(results)}"
+                  + "".join(f", {name} {n}" for name, n in by_limit.items()))
     return 0 if all_ok else 1
