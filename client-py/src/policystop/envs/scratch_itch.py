@@ -28,8 +28,12 @@ SCRATCH_MAX_FORCE = 10.0
 SCRATCHES_NEEDED = 25
 TIP_RADIUS = 0.012
 
+# Contact stiffness 500 N/m (forearm soft tissue behind a compliant tip): a scratch's force window
+# (touching, under 10 N) is then about 2 cm of depth. At 1500 N/m it was about 7 mm; a policy
+# trained on those demonstrations (tool height near the itch spread over 2.4 cm against the
+# demonstrator's 1 cm) mostly hovered or pressed past 10 N and scratched in 5 of 200 rollouts.
 SCRATCHER = ToolSpec(
-    name="scratcher", tip=0.13, color="0.85 0.8 0.6 1", stiffness=1500.0, damping=40.0,
+    name="scratcher", tip=0.13, color="0.85 0.8 0.6 1", stiffness=500.0, damping=25.0,
     shapes=(('<capsule radius="0.007" length="0.1"/>', (-0.065, 0, 0), (0, math.pi / 2, 0)),
             (f'<sphere radius="{TIP_RADIUS}"/>', (0, 0, 0), (0, 0, 0))))
 

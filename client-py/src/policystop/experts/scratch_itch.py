@@ -24,7 +24,8 @@ class ScratchItchExpert(WaypointExpert):
         super().__init__(env, seed)
         self.amplitude = float(self.rng.uniform(0.013, 0.017))  # m either side of the itch
         self.hover = float(self.rng.uniform(0.05, 0.09))
-        self.regulator = PressRegulator(target_force=float(self.rng.uniform(2.0, 4.0)))
+        # Mid-window: a scratch needs contact under 10 N.
+        self.regulator = PressRegulator(target_force=float(self.rng.uniform(4.5, 6.5)))
         self.phase = "above"
         self.direction = 1.0
 
