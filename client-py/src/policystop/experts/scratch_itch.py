@@ -4,8 +4,8 @@ forth along the forearm with a regulated, gentle force.
 A stroke runs from one end of the scratch to the other over a few steps and turns where the tool
 arrives, so the rhythm follows from what the policy observes (the tool's offset from the itch and
 its motion over the observation history). A direction flip at every step instead is an
-oscillation at the action sequence's Nyquist rate, which a diffusion policy's temporal UNet
-smooths away: trained on such demonstrations it reached 0-4.5 % success."""
+oscillation at the action sequence's Nyquist rate, the rhythm a temporal-convolution policy
+finds hardest to reproduce."""
 
 from __future__ import annotations
 
