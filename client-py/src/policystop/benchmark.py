@@ -35,6 +35,8 @@ from typing import Callable
 
 import numpy as np
 
+from policystop.envs.registry import env_id_of
+
 TASK_NAMES = ("feeding", "bed_bathing", "scratch_itch", "arm_manipulation")
 TEST_SEED_START = 100_000  # the study's test seeds 100000-100199
 CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration seeds
@@ -156,7 +158,8 @@ class Stage:
 def policy_identity(preset: Preset, task: str) -> dict:
     """What the task's policy is trained with (stage parameters: what depends on it reruns)."""
     overrides = preset.policy_overrides.get(task, {})
-    return {"iters": preset.policy_iters[task], **({"config": overrides} if overrides else {})}
+    return {"env": env_id_of(task), "iters": preset.policy_iters[task],
+            **({"config": overrides} if overrides else {})}
 
 
 def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
@@ -169,7 +172,8 @@ def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) ->
     task = paths.task
     n_demos, iters = preset.demos[task], preset.policy_iters[task]
     overrides = preset.policy_overrides.get(task, {})
-    Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0}, [paths.demos]).run(
+    Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0, "env": env_id_of(task)},
+          [paths.demos]).run(
         lambda: collect(task, n_demos, paths.demos, seed_start=0, workers=workers))
 
     def train_policy() -> None:
@@ -213,7 +217,8 @@ def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int) -> None:
             calibrate_bundle(paths.bundle(kind), calibration, preset.alpha,
                              preset.calibration_source, seed=seed)
 
-        Stage(paths, f"detector-{kind}", {"epochs_scale": preset.detector_epochs_scale, "seed": seed,
+        Stage(paths, f"detector-{kind}", {"env": env_id_of(task),
+                                          "epochs_scale": preset.detector_epochs_scale, "seed": seed,
                                           "alpha": preset.alpha, "demos": n_demos,
                                           "calibration": [preset.calibration_source,
                                                           preset.calibration_episodes,
@@ -341,7 +346,6 @@ def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Pat
     from policystop.data import EpisodeStore
     from policystop.guard import run_guarded_episode
     from policystop.policy.diffusion import DiffusionPolicy
-    from policystop.policy.rollout import env_id_of
     from policystop.policy.runner import PolicyController
 
     unguarded = EpisodeStore(paths.test)

@@ -29,9 +29,10 @@ import torch
 from policystop.client import Decision, StopCheckClient
 from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
+from policystop.envs.registry import env_id_of
 from policystop.policy.diffusion import DiffusionPolicy
 from policystop.policy.labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, unsafe_label
-from policystop.policy.rollout import env_id_of, record_seeds
+from policystop.policy.rollout import record_seeds
 from policystop.policy.runner import PolicyController
 
 HOLD = np.zeros(7, dtype=np.float32)

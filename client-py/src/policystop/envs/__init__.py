@@ -2,7 +2,7 @@
 
     TASKS                                     short name -> (gymnasium id, entry point)
     make_env(task, render_mode=None, terminate_on_success=True, max_steps=200) -> CaregivingEnv
-    gymnasium.make("policystop/Feeding-v0")   also BedBathing-v0, ScratchItch-v0,
+    gymnasium.make("policystop/Feeding-v0")   also BedBathing-v0, ScratchItch-v1,
                                               ArmManipulation-v0 (registered on import)
     CaregivingEnv: reset(seed=...) -> (obs, info); step(a) -> (obs, reward, terminated,
         truncated, info); render() -> uint8 [H, W, 3] with render_mode="rgb_array";

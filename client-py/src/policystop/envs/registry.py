@@ -6,15 +6,24 @@ import importlib
 
 import gymnasium as gym
 
-# short name -> (gymnasium id, "module:Class")
+# short name -> (gymnasium id, "module:Class"). An id's version goes up whenever the task's
+# dynamics or its demonstrator change, so that data recorded on the old version is told apart
+# (the benchmark's collect stage records it). ScratchItch-v1: stroke rhythm, compliant contact.
 TASKS = {
     "feeding": ("policystop/Feeding-v0", "policystop.envs.feeding:FeedingEnv"),
     "bed_bathing": ("policystop/BedBathing-v0", "policystop.envs.bed_bathing:BedBathingEnv"),
-    "scratch_itch": ("policystop/ScratchItch-v0", "policystop.envs.scratch_itch:ScratchItchEnv"),
+    "scratch_itch": ("policystop/ScratchItch-v1", "policystop.envs.scratch_itch:ScratchItchEnv"),
     "arm_manipulation": ("policystop/ArmManipulation-v0",
                          "policystop.envs.arm_manipulation:ArmManipulationEnv"),
 }
 MAX_EPISODE_STEPS = 200
+
+
+def env_id_of(task: str) -> str:
+    """The gymnasium id of a task."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
+    return TASKS[task][0]
 
 
 def env_class(task: str):

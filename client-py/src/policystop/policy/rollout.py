@@ -17,18 +17,13 @@ import numpy as np
 import torch
 
 from policystop.data import Episode, EpisodeWriter
-from policystop.envs import INFO_KEYS, TASKS
+from policystop.envs import INFO_KEYS
+from policystop.envs.registry import env_id_of
 from policystop.progress import progress_bar
 
 from .diffusion import DiffusionPolicy, load_checkpoint
 from .labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, failure_label, unsafe_label
 from .runner import PolicyController
-
-
-def env_id_of(task: str) -> str:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
-    return TASKS[task][0]
 
 
 def make_env(task: str) -> gym.Env:
