@@ -75,11 +75,12 @@ PRESETS = {
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
-                    # At 6000 iterations bed bathing's validation loss was still falling.
+                    # Test success at 6000 / 12000 iterations: bed bathing 23.0 / 43.5 %, arm
+                    # manipulation 33.5 / 78.0 % (12000 take ~21 min with 2 threads).
                     policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
                                   "arm_manipulation": 12000},
                     # Scratch itch executes 2 planned actions per call (closer to contact
-                    # feedback; the study's Feeding policy also executed 2).
+                    # feedback; the study's Feeding policy also executed 2): 70.5 % on v1.
                     policy_overrides={"scratch_itch": {"n_action_steps": 2}},
                     test_episodes=200, calibration_episodes=100,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
