@@ -93,7 +93,7 @@ def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float, tuple[
     safety limits of the rollout labels that it exceeded)."""
     from policystop.experts import make_expert
     from policystop.experts.runner import expert_seed
-    from policystop.policy.labels import SAFETY_LIMITS
+    from policystop.policy.labels import SAFETY_LIMITS, exceeded_limits
 
     task, seed = job
     env = _bench_envs.get(task)
@@ -105,7 +105,7 @@ def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float, tuple[
     expert = make_expert(env, expert_seed(seed))
     expert.reset()
     step_seconds, steps, success, done = 0.0, 0, False, False
-    peaks = dict.fromkeys(SAFETY_LIMITS, 0.0)
+    signals: dict[str, list[float]] = {name: [] for name in SAFETY_LIMITS}
     while not done:
         action = expert.act(observation)
         started = time.perf_counter()
@@ -114,10 +114,9 @@ def _benchmark_seed(job: tuple[str, int]) -> tuple[int, bool, int, float, tuple[
         steps += 1
         success = success or info["success"]
         done = terminated or truncated
-        for name in peaks:
-            peaks[name] = max(peaks[name], float(info[name]))
-    exceeded = tuple(name for name, limit in SAFETY_LIMITS.items() if peaks[name] > limit)
-    return seed, success, steps, step_seconds, exceeded
+        for name, values in signals.items():
+            values.append(info[name])
+    return seed, success, steps, step_seconds, tuple(exceeded_limits(signals))
 
 
 _bench_envs: dict = {}

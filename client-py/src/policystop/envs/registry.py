@@ -19,17 +19,19 @@ TASKS = {
 MAX_EPISODE_STEPS = 200
 
 
-def env_id_of(task: str) -> str:
-    """The gymnasium id of a task."""
+def _entry(task: str) -> tuple[str, str]:
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
-    return TASKS[task][0]
+    return TASKS[task]
+
+
+def env_id_of(task: str) -> str:
+    """The gymnasium id of a task."""
+    return _entry(task)[0]
 
 
 def env_class(task: str):
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
-    module, name = TASKS[task][1].split(":")
+    module, name = _entry(task)[1].split(":")
     return getattr(importlib.import_module(module), name)
 
 
