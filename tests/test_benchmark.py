@@ -31,7 +31,8 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
 
     task = report / "feeding"
     expected = ["evaluation.md", "evaluation.csv", "evaluation.json", "deployment.md",
-                "deployment.csv", "deployment.json", "demonstration.png"]
+                "deployment.csv", "deployment.json", "demonstration.png", "paper_comparison.md",
+                "paper_comparison.json"]
     expected += [f"{prefix}_feeding-{kind}.png" for kind in KINDS for prefix in ("roc", "scores")]
     missing = [name for name in expected if not (task / name).is_file()]
     assert not missing, missing
@@ -43,6 +44,9 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     evaluation = summary["results"]["feeding"]["evaluation"]
     assert evaluation["n_episodes"] == 12
     assert {r["detector"] for r in evaluation["results"]} == {f"feeding-{k}" for k in KINDS}
+    comparison = json.loads((task / "paper_comparison.json").read_text())
+    assert comparison["task"] == "feeding" and comparison["paper_test_success"] == 0.83
+    assert comparison["test_success"] == 1 - evaluation["label_counts"]["failure"] / 12
     deployment = summary["results"]["feeding"]["deployment"]
     assert [d["episodes"] for d in deployment] == [3] * len(KINDS)
     for d in deployment:

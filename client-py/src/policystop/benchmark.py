@@ -237,6 +237,7 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
     from policystop.data import EpisodeStore
     from policystop.evaluate import evaluate
     from policystop.guard import GuardSettings, deployment_row, guarded_rollouts
+    from policystop.paper_reference import write_comparison
 
     task = paths.task
     names = [paths.bundle(k).name for k in preset.kinds]
@@ -244,6 +245,7 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
     with StopCheckClient(server, token=token) as client:
         log(f"{task}: ScoreEpisodes on {paths.test}")
         evaluation = evaluate(client, names, paths.test, task_report)
+    comparison = write_comparison(evaluation, task, task_report)
     unguarded = EpisodeStore(paths.test)
     seeds = [int(s) for s in unguarded.meta("seed")[:preset.guard_episodes]]
     rows = []
@@ -255,7 +257,8 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
         rows.append(deployment_row(settings.detector, EpisodeStore(paths.guarded(kind)), unguarded))
     write_deployment(rows, task_report)
     demonstration_figure(paths, preset, server, task_report, token)
-    return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows]}
+    return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows],
+            "paper_comparison": asdict(comparison)}
 
 
 def write_policy_report(paths: TaskPaths, out: Path, seed: int) -> str:
@@ -496,6 +499,10 @@ def summary_markdown(summary: dict) -> str:
                      if d else "")
             lines.append(f"| {r['detector']} | {fmt(r['auroc'][1])} | {fmt(r['auroc'][2])} | "
                          f"{fmt(r['auroc'][5])} | {split} |")
+        lines.append("")
+        for t in result["paper_comparison"]["targets"]:
+            met = "undefined" if t["met"] is None else ("met" if t["met"] else "not met")
+            lines.append(f"- {t['claim']}: {met} (ours {t['ours']}; paper {t['paper']})")
         lines.append("")
     return "\n".join(lines)
 

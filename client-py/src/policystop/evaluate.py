@@ -28,6 +28,7 @@ import numpy as np
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
 from policystop.metrics import MILESTONES, auroc, fpr_at_tpr, milestone_scores, roc_curve
+from policystop.paper_reference import PAPER_TABLES, comparison_markdown, write_comparison
 
 LABELS = ("failure", "unsafe")
 # Episodes per ScoreEpisodes request: 50 x 200 steps x 32 floats stays far below the message limit.
@@ -272,6 +273,8 @@ def register(subparsers) -> None:
     p.add_argument("--server", help="HOST:PORT of a server serving --bundles (default: start one)")
     p.add_argument("--server-bin", help="policystop-server binary (default: the repository build)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--paper-task", choices=sorted(PAPER_TABLES),
+                   help="also write paper_comparison.{md,json}: ours beside the paper's table for this task")
     p.set_defaults(func=_main)
 
 
@@ -286,6 +289,8 @@ def _main(args) -> int:
         with StopCheckClient(target) as client:
             evaluation = evaluate(client, names, args.test, args.out, plots=not args.no_plots)
         print(markdown(evaluation))
+        if args.paper_task:
+            print(comparison_markdown(evaluation, write_comparison(evaluation, args.paper_task, args.out)))
 
     if args.server:
         run(args.server)

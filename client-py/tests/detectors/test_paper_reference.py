@@ -1,0 +1,71 @@
+"""The paper comparison: the targets' verdicts follow our numbers, differences are listed."""
+
+import pytest
+
+from policystop.evaluate import DetectorResult, Evaluation
+from policystop.paper_reference import (PAPER_POLICY_SUCCESS, PAPER_TABLES, compare,
+                                        comparison_markdown, write_comparison)
+
+KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
+
+
+def evaluation_with(aurocs: dict[str, list[float | None]], failures: int = 50) -> Evaluation:
+    evaluation = Evaluation(test_store="test.zarr", n_episodes=200,
+                            label_counts={"failure": failures, "unsafe": 10})
+    for kind, values in aurocs.items():
+        evaluation.results.append(DetectorResult(f"feeding-{kind}", kind, "failure", values,
+                                                 [0.5] * 6, None))
+        # the unsafe label must not enter the comparison with the paper's failure tables
+        evaluation.results.append(DetectorResult(f"feeding-{kind}", kind, "unsafe", [0.0] * 6,
+                                                 [1.0] * 6, None))
+    return evaluation
+
+
+def test_the_transcribed_tables_are_complete():
+    assert set(PAPER_TABLES) == set(PAPER_POLICY_SUCCESS)
+    for task, table in PAPER_TABLES.items():
+        assert set(table) == set(KINDS), task
+        for auroc, fpr in table.values():
+            assert len(auroc) == len(fpr) == 6
+            assert all(0.0 <= v <= 1.0 for v in auroc + fpr)
+
+
+def test_targets_follow_our_numbers_not_the_papers():
+    paper = {k: list(v[0]) for k, v in PAPER_TABLES["feeding"].items()}
+    met = compare(evaluation_with(paper), "feeding")
+    assert [t.met for t in met.targets] == [True, True]
+    assert met.differences == []
+    assert met.test_success == pytest.approx(0.75)
+
+    worse = {**paper, "wm_mvt_flow": [0.7, 0.7, 0.9, 0.9, 0.9, 0.89],
+             "cnn_ensemble": [0.7, 0.7, 0.7, 0.8, 0.8, 0.85], "vae": [0.5] * 6,
+             "mvt_flow": [0.7, 0.75, 0.8, 0.9, 0.9, 0.88], "mlp_ensemble": [0.5] * 6,
+             "tranad": [0.5] * 6}
+    missed = compare(evaluation_with(worse), "feeding")
+    best, flows = missed.targets
+    assert best.met is False and best.ours.startswith("wm_mvt_flow 0.890")
+    # wm beats plain at 30 % but not at 20 %: the claim needs both
+    assert flows.met is False
+    assert ("vae", "100%", 0.5, 1.0) in missed.differences
+    assert not any(kind == "mvt_flow" and prefix == "10%" for kind, prefix, _, _ in missed.differences)
+
+
+def test_undefined_metrics_give_an_undefined_verdict(tmp_path):
+    evaluation = evaluation_with({k: [None] * 6 for k in KINDS}, failures=0)
+    comparison = write_comparison(evaluation, "scratch_itch", tmp_path)
+    assert [t.met for t in comparison.targets] == [None, None]
+    text = (tmp_path / "paper_comparison.md").read_text()
+    assert "undefined" in text and "| wm_mvt_flow (WM MVT-Flow) | – / 0.74 |" in text
+    assert (tmp_path / "paper_comparison.json").exists()
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="no table"):
+        compare(evaluation_with({}), "dressing")
+
+
+def test_markdown_marks_a_missed_target():
+    worse = {k: [0.6] * 6 for k in KINDS}
+    evaluation = evaluation_with(worse)
+    text = comparison_markdown(evaluation, compare(evaluation, "arm_manipulation"))
+    assert "| **no** |" in text and "0.60 / 0.88" in text
