@@ -67,11 +67,28 @@ def test_cnn_one_pass_scores_equal_a_masked_pass_per_prefix(trained, steps):
     scorer = trained["cnn_ensemble"].module
     reference = MaskedSequenceScorer(scorer.scaler, scorer.model, MAX_HORIZON, even_channels=False)
     obs, act, lengths = random_batch(3, steps, seed=steps)
+    baseline = scorer.baseline
     with torch.no_grad():
-        expected = reference(obs, act, lengths)
+        expected = reference(obs, act, lengths) - baseline[:steps]
         torch.testing.assert_close(scorer(obs, act, lengths), expected, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(scorer.score_last(obs, act, lengths),
-                                   reference.score_last(obs, act, lengths), rtol=1e-5, atol=1e-6)
+                                   reference.score_last(obs, act, lengths) - baseline[lengths - 1],
+                                   rtol=1e-5, atol=1e-6)
+
+
+def test_cnn_scores_are_centred_on_the_validation_demonstrations(trained, demos):
+    """The per-step baseline is the validation demos' mean raw disagreement: their centred
+    scores average zero at every step, while the raw disagreement decays with the prefix."""
+    scorer = trained["cnn_ensemble"].module
+    _, val = demos
+    obs, act, lengths = pad_episodes(val)
+    with torch.no_grad():
+        centred = scorer(obs, act, lengths)
+    shortest = int(lengths.min())
+    torch.testing.assert_close(centred[:, :shortest].mean(dim=0), torch.zeros(shortest),
+                               rtol=0, atol=1e-5)
+    assert scorer.baseline[0] > scorer.baseline[shortest - 1] > 0
+    assert torch.all(scorer.baseline[int(lengths.max()):] == scorer.baseline[int(lengths.max()) - 1])
 
 
 @pytest.mark.parametrize("kind", KINDS)

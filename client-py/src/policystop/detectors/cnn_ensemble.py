@@ -5,8 +5,15 @@ Each of five CNN members reads a prefix s_0..s_{k-1}, a_0..a_{k-1} in a fixed 20
 Conv1d(D, D, 3) -> LayerNorm -> GELU -> Conv1d(D, 15, 3) -> GELU -> Dropout(0.5) ->
 Linear(15*200, 2*obs). Trained on every prefix of every demonstration with the Gaussian NLL.
 Raw score of prefix 0..t = std across members of the predicted next-state mean (from the whole
-prefix), averaged over dims; the server aggregates with a running max. The five members run as
-one grouped convolution; each draws its own minibatches.
+prefix), averaged over dims, minus the mean of that disagreement at step t on the validation
+demonstrations; the server aggregates with a running max. The five members run as one grouped
+convolution; each draws its own minibatches.
+
+Why the per-step baseline (not in the study): with a short prefix the members disagree most, for
+every episode alike. On Feeding at paper size the uncentred disagreement was 0.42 at step 0 for
+successes and failures alike and fell to 0.19 by step 40, so the running max stayed at its step-0
+value for about 100 steps: AUROC 0.50 at 10-50 % and 0.57 at 75 %. The validation
+demonstrations' mean at each step removes that common decay and nothing episode-specific.
 
 Scoring is exact but not a masked pass per prefix (`CNNPrefixScorer`): the two k=3 convolutions
 give every conv feature a reach of ±2 steps and the head is linear, so for a prefix of length k
@@ -25,7 +32,8 @@ from torch import nn
 from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
                                          episode_signals, gaussian_nll, keep_prefix,
-                                         masked_signals, scaled_epochs, seed_everything, soft_bound)
+                                         masked_signals, pad_episodes, scaled_epochs,
+                                         seed_everything, soft_bound)
 from policystop.detectors.mlp_ensemble import EnsembleLinear
 
 
@@ -96,6 +104,8 @@ class CNNPrefixScorer(nn.Module):
         self.horizon = horizon
         self.members, self.state_dim = model.members, model.state_dim
         self.features = model.conv2.out_channels // model.members
+        # the demonstrations' mean raw disagreement at each step (set by `fit_baseline`)
+        self.register_buffer("baseline", torch.zeros(horizon))
         with torch.no_grad():  # all-masked tail: suffix sums of its head terms, [H+1, M, O]
             masked = torch.zeros(1, model.channels, horizon)
             terms = self.head_terms(self.conv_features(masked), self.head_weight())[0]
@@ -165,7 +175,7 @@ class CNNPrefixScorer(nn.Module):
                                       k.repeat(obs.shape[0]))
         window = window.reshape(obs.shape[0], steps, self.members, self.features, 4)
         out = self.model.head.bias[:, 0] + before + after + self.window_terms(window, k, weight)
-        return self.disagreement(out)
+        return self.disagreement(out) - self.baseline[:steps]
 
     @torch.jit.export
     def score_last(self, obs: torch.Tensor, act: torch.Tensor,
@@ -173,7 +183,26 @@ class CNNPrefixScorer(nn.Module):
         # one prefix: its masked 200-step pass is already the cheapest way (fewest ops)
         obs_n, act_n = self.scaler(obs, act)
         x = masked_signals(obs_n, act_n, lengths, self.horizon, even_channels=False)
-        return self.model(x)
+        return self.model(x) - self.baseline.index_select(0, (lengths - 1).clamp(0, self.horizon - 1))
+
+    def fit_baseline(self, episodes: list[Trajectory], min_episodes: int = 5) -> None:
+        """The mean raw disagreement at each step over `episodes` (demonstrations, never test
+        rollouts). Demonstrations end at success, so late steps have few of them: from the first
+        step reached by fewer than `min_episodes` (or all, if fewer) the last value carries on."""
+        self.baseline.zero_()
+        with torch.no_grad():
+            obs, act, lengths = pad_episodes(episodes, self.horizon)
+            raw = torch.cat([self(obs[i:i + 32], act[i:i + 32], lengths[i:i + 32])
+                             for i in range(0, len(episodes), 32)])
+        steps = raw.shape[1]
+        observed = torch.arange(steps)[None, :] < lengths[:, None]
+        count = observed.sum(dim=0)
+        mean = (raw * observed).sum(dim=0) / count.clamp(min=1)
+        enough = count >= min(min_episodes, len(episodes))
+        baseline = torch.zeros(self.horizon)
+        for t in range(self.horizon):
+            baseline[t] = mean[t] if t < steps and enough[t] else baseline[max(t - 1, 0)]
+        self.baseline.copy_(baseline)
 
 
 def every_prefix(lengths: torch.Tensor) -> torch.Tensor:
@@ -237,4 +266,6 @@ class CNNEnsembleDetector(Detector):
                 best.update(epoch, total / len(val_pairs))
         best.restore()
         self.training_info.update(best_epoch=best.best_epoch, best_val_loss=best.best_loss)
-        return CNNPrefixScorer(scaler, model.eval(), cfg.horizon)
+        scorer = CNNPrefixScorer(scaler, model.eval(), cfg.horizon)
+        scorer.fit_baseline(val)
+        return scorer
