@@ -137,13 +137,14 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
              f"{100 * comparison.paper_test_success:.1f} %. A different success rate is a different "
              "test set: fewer failures make each one weigh more in AUROC."]
     fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    paper_fmt = lambda v: f"{v:.3f}" if v < 0.01 else f"{v:.2f}"  # the paper prints 0.001  # noqa: E731
     for title, metric, column in (("AUROC", "auroc", 0), ("FPR@TPR95", "fpr_at_tpr95", 1)):
         lines += ["", f"## {title}, ours / paper", "",
                   "| Method (paper's name) | " + " | ".join(PREFIXES) + " |",
                   "|---|" + "---|" * len(PREFIXES)]
         for kind, values in _failure_metric(evaluation, metric).items():
             reference = paper.get(kind)
-            cells = [f"{fmt(v)} / {reference[column][i]:g}" if reference else fmt(v)
+            cells = [f"{fmt(v)} / {paper_fmt(reference[column][i])}" if reference else fmt(v)
                      for i, v in enumerate(values)]
             lines.append(f"| {kind} ({PAPER_METHOD.get(kind, '?')}) | " + " | ".join(cells) + " |")
     lines += ["", "## Targets", "", "| claim | ours | paper | met |", "|---|---|---|---|"]

@@ -55,7 +55,7 @@ def test_undefined_metrics_give_an_undefined_verdict(tmp_path):
     comparison = write_comparison(evaluation, "scratch_itch", tmp_path)
     assert [t.met for t in comparison.targets] == [None, None]
     text = (tmp_path / "paper_comparison.md").read_text()
-    assert "undefined" in text and "| wm_mvt_flow (WM MVT-Flow) | – / 0.74 |" in text
+    assert "undefined" in text and "| wm_mvt_flow (WM MVT-Flow) | – / 0.74 | – / 0.78 |" in text
     assert (tmp_path / "paper_comparison.json").exists()
 
 
@@ -69,3 +69,7 @@ def test_markdown_marks_a_missed_target():
     evaluation = evaluation_with(worse)
     text = comparison_markdown(evaluation, compare(evaluation, "arm_manipulation"))
     assert "| **no** |" in text and "0.60 / 0.88" in text
+    # the paper's own precision: two decimals, and 0.001 where it printed 0.001
+    assert "| 0.60 / 0.80 |" in text and "| 0.50 / 0.01 |" in text
+    feeding = comparison_markdown(evaluation, compare(evaluation, "feeding"))
+    assert "| 0.60 / 1.00 |" in feeding and "| 0.50 / 0.001 |" in feeding
