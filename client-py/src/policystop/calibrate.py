@@ -8,11 +8,16 @@ h = the ceil((n+1)(1-alpha))-th smallest r_i, and thr_t = mu_t + h * sigma_t.
 Under exchangeability a new successful episode crosses its thresholds (gets stopped) with
 probability <= alpha. That needs ceil((n+1)(1-alpha)) <= n, i.e. n >= 1/alpha - 1.
 
-Episodes shorter than the horizon: an episode contributes only the steps it has. Its r_i is the
-max over its own steps (that is exactly the event "stopped while it ran", so the guarantee holds),
-and mu_t, sigma_t use the band episodes still running at t; at steps where fewer than two band
-episodes run, mu and sigma hold their last value. sigma_t is floored at 1e-3 x its median over
-steps so that a step where all scores agree cannot make every threshold infinite.
+Episodes shorter than the horizon (a success ends the episode): in the conformal part an episode
+contributes only the steps it has; its r_i is the max over its own steps, exactly the event
+"stopped while it ran", so the guarantee holds. In the band part a finished episode holds its
+final score to the horizon, as the evaluation protocol scores a normal episode shorter than a
+milestone (reference §1). Counting only the band episodes still running at t made mu_t and
+sigma_t rest on the few slowest successes late in an episode: on Feeding at paper size one
+success's jump gave a threshold spike of 1300x its neighbours at step 56 (MLP ensemble). The
+band is only the thresholds' shape, fitted on episodes apart from the conformal part, so holding
+changes no guarantee. sigma_t is floored at 1e-3 x its median over steps so that a step where all
+scores agree cannot make every threshold infinite.
 """
 
 from __future__ import annotations
@@ -48,18 +53,13 @@ def split_sizes(n_total: int, band_fraction: float) -> tuple[int, int]:
 
 
 def band(episode_scores: Sequence[np.ndarray], horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """mu_t, sigma_t [horizon] over the episodes running at each step (see module doc)."""
-    padded = np.full((len(episode_scores), horizon), np.nan)
+    """mu_t, sigma_t [horizon] over all band episodes, each holding its final score (module doc)."""
+    held = np.empty((len(episode_scores), horizon))
     for i, scores in enumerate(episode_scores):
-        padded[i, :min(len(scores), horizon)] = scores[:horizon]
-    running = np.isfinite(padded).sum(axis=0)
-    mu, sigma = np.empty(horizon), np.empty(horizon)
-    for t in range(horizon):
-        if running[t] >= 2:
-            column = padded[np.isfinite(padded[:, t]), t]
-            mu[t], sigma[t] = column.mean(), column.std(ddof=1)
-        else:  # hold the last step that had enough episodes
-            mu[t], sigma[t] = mu[t - 1], sigma[t - 1]
+        n = min(len(scores), horizon)
+        held[i, :n] = scores[:n]
+        held[i, n:] = scores[n - 1]
+    mu, sigma = held.mean(axis=0), held.std(axis=0, ddof=1)
     floor = max(SIGMA_FLOOR * float(np.median(sigma)), 1e-12)
     return mu, np.maximum(sigma, floor)
 

@@ -8,7 +8,7 @@ import pytest
 from synthetic_episodes import episodes
 
 from policystop.bundle import load_bundle, read_manifest
-from policystop.calibrate import (CalibrationError, calibrate_bundle, functional_conformal,
+from policystop.calibrate import (CalibrationError, band, calibrate_bundle, functional_conformal,
                                   min_conformal_episodes)
 from policystop.metrics import stop_steps
 
@@ -50,6 +50,14 @@ def test_thresholds_vary_with_the_step_and_cover_the_horizon():
     assert thresholds[150] > thresholds[10]  # the scores drift up: so does the band
     assert (calibration.method, calibration.source, calibration.n_episodes) == (
         "functional_conformal", "rollouts", 60)
+
+
+def test_band_holds_a_finished_episodes_final_score():
+    """A success that ended still counts in mu_t, sigma_t with its final score, so late steps
+    do not rest on the few slowest episodes."""
+    mu, sigma = band([np.array([1.0, 2.0, 3.0]), np.array([5.0]), np.array([0.0, 4.0])], 4)
+    np.testing.assert_allclose(mu, [2.0, 11 / 3, 4.0, 4.0])
+    np.testing.assert_allclose(sigma[3], np.std([3.0, 5.0, 4.0], ddof=1))
 
 
 def test_refuses_fewer_episodes_than_alpha_allows():
