@@ -348,6 +348,7 @@ def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Pat
 
     from policystop.client import StopCheckClient
     from policystop.data import EpisodeStore
+    from policystop.evaluate import score_axis_scale
     from policystop.guard import run_guarded_episode
     from policystop.policy.diffusion import DiffusionPolicy
     from policystop.policy.runner import PolicyController
@@ -398,6 +399,7 @@ def demonstration_figure(paths: TaskPaths, preset: Preset, server: str, out: Pat
         ax.axvline(t, color="grey", lw=0.6, ls=":")
     if stop >= 0:
         ax.axvline(stop, color="tab:red", lw=1.5, ls="--", label=f"halt at step {stop}")
+    score_axis_scale(ax, score, threshold)
     ax.set_xlim(0, 200)
     ax.set_xlabel("step")
     ax.set_ylabel("score")

@@ -193,6 +193,17 @@ def write_reports(evaluation: Evaluation, out_dir: Path) -> None:
 
 # -- figures ---------------------------------------------------------------------------------
 
+def score_axis_scale(ax, *curves: Sequence[float] | None) -> None:
+    """A symmetric-log y axis where the plotted values span more than three decades: the flows'
+    scores of a failed episode reach 1e11 beside thresholds of 1e5, which a linear axis flattens
+    to zero. Linear within the median magnitude, so the near-zero (and negative) part stays legible."""
+    values = np.abs(np.concatenate([np.asarray(c, dtype=np.float64).ravel() for c in curves
+                                    if c is not None]))
+    values = values[np.isfinite(values) & (values > 0)]
+    if values.size and values.max() > 1e3 * np.median(values):
+        ax.set_yscale("symlog", linthresh=float(np.median(values)))
+
+
 def _pick_episodes(scores: Sequence[np.ndarray], failures: np.ndarray) -> tuple[int | None, int | None]:
     """The most typical normal episode (median final score) and the failure with the largest final score."""
     finals = np.array([s[-1] for s in scores])
@@ -229,6 +240,7 @@ def plot_scores(path: Path, name: str, scores: Sequence[np.ndarray], failures: n
             ax.axvline(t + 1, color=colour, ls="--", lw=1)
             ax.annotate("STOP", (t + 1, s[t]), color=colour, xytext=(4, 6),
                         textcoords="offset points", fontsize=9, weight="bold")
+    score_axis_scale(ax, thresholds, *[scores[i] for i in (normal, failing) if i is not None])
     ax.set_xlabel("step")
     ax.set_ylabel("anomaly score")
     ax.set_title(f"{name}: score over time against the threshold")
