@@ -118,8 +118,10 @@ def test_server_killed_mid_episode_halts_the_robot_fail_closed(feeding_models, s
     env = make_env("feeding")
     try:
         with StopCheckClient(server.target, step_deadline_s=0.5) as client:
+            # seed 1000 runs clean under this detector (the normal-episode test): a detector
+            # stop before the kill would hide the fail-closed one
             episode, _ = run_guarded_episode(env, ExpertController(env, on_step=kill), client,
-                                             DETECTOR, 1001)
+                                             DETECTOR, 1000)
     finally:
         env.close()
         server.stop()
