@@ -480,6 +480,8 @@ def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages:
 
 
 def summary_markdown(summary: dict) -> str:
+    from policystop.paper_reference import verdict
+
     lines = [f"# policystop benchmark ({summary['preset']})", "",
              f"Tasks: {', '.join(summary['tasks'])}; seed {summary['seed']}; test seeds "
              f"{summary['seeds']['test']}; calibration seeds {summary['seeds']['calibration']}; "
@@ -503,8 +505,7 @@ def summary_markdown(summary: dict) -> str:
                          f"{fmt(r['auroc'][5])} | {split} |")
         lines.append("")
         for t in result["paper_comparison"]["targets"]:
-            met = "undefined" if t["met"] is None else ("met" if t["met"] else "not met")
-            lines.append(f"- {t['claim']}: {met} (ours {t['ours']}; paper {t['paper']})")
+            lines.append(f"- {t['claim']}: {verdict(t['met'])} (ours {t['ours']}; paper {t['paper']})")
         lines.append("")
     return "\n".join(lines)
 

@@ -66,6 +66,10 @@ DIFFERENCE = 0.10
 BEST_AUROC_TARGET = 0.90
 
 
+def verdict(met: bool | None) -> str:
+    return "undefined" if met is None else ("yes" if met else "**no**")
+
+
 @dataclass
 class Target:
     claim: str
@@ -149,7 +153,7 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
             lines.append(f"| {kind} ({PAPER_METHOD.get(kind, '?')}) | " + " | ".join(cells) + " |")
     lines += ["", "## Targets", "", "| claim | ours | paper | met |", "|---|---|---|---|"]
     for t in comparison.targets:
-        met = "undefined" if t.met is None else ("yes" if t.met else "**no**")
+        met = verdict(t.met)
         lines.append(f"| {t.claim} | {t.ours} | {t.paper} | {met} |")
     lines += ["", f"## Differences of {DIFFERENCE:.2f} AUROC or more", ""]
     if comparison.differences:
