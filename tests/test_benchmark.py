@@ -28,6 +28,8 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     workdir, report = tmp_path / "work", tmp_path / "report"
     first = run_benchmark(workdir, report)
     assert first.returncode == 0, first.stderr[-4000:]
+    # the default 2 workers train the detector kinds side by side, one process each
+    assert f"feeding: training {len(KINDS)} detector kinds in 2 processes" in first.stderr
 
     task = report / "feeding"
     expected = ["evaluation.md", "evaluation.csv", "evaluation.json", "deployment.md",

@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 import platform
 import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -197,12 +199,27 @@ def prepare_policy(paths: TaskPaths, preset: Preset, seed: int, workers: int) ->
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
 
 
-def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int) -> None:
+def detector_stage(paths: TaskPaths, preset: Preset, seed: int, kind: str) -> Stage:
+    return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
+                                             "epochs_scale": preset.detector_epochs_scale,
+                                             "seed": seed, "alpha": preset.alpha,
+                                             "demos": preset.demos[paths.task],
+                                             "calibration": [preset.calibration_source,
+                                                             preset.calibration_episodes,
+                                                             preset.calibration_holdout],
+                                             # thresholds from policy rollouts follow the policy
+                                             "policy": (policy_identity(preset, paths.task)
+                                                        if preset.calibration_source == "rollouts"
+                                                        else None)},
+                 [paths.bundle(kind)])
+
+
+def train_detectors(paths: TaskPaths, preset: Preset, seed: int, kinds: list[str]) -> None:
+    """Fit, export and calibrate `kinds` one after the other, each as its own stage."""
     from policystop.calibrate import calibrate_bundle
     from policystop.data import EpisodeStore
     from policystop.detectors import Trajectory, make_detector, split_train_val
 
-    task, n_demos = paths.task, preset.demos[paths.task]
     demos = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.demos)]
     if preset.calibration_source == "demonstrations":
         demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
@@ -210,25 +227,50 @@ def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int) -> None:
         calibration = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.calibration)
                        if e.meta["success"]]
     train_set, val_set = split_train_val(demos, 0.1, seed)
-    for kind in preset.kinds:
+    for kind in kinds:
         def fit_and_export(kind: str = kind) -> None:
             detector = make_detector(kind, epochs_scale=preset.detector_epochs_scale)
             detector.fit(train_set, val_set, seed=seed)
-            detector.export(paths.bundle(kind), training={"data": str(paths.demos), "task": task})
+            detector.export(paths.bundle(kind), training={"data": str(paths.demos), "task": paths.task})
             calibrate_bundle(paths.bundle(kind), calibration, preset.alpha,
                              preset.calibration_source, seed=seed)
 
-        Stage(paths, f"detector-{kind}", {"env": env_id_of(task),
-                                          "epochs_scale": preset.detector_epochs_scale, "seed": seed,
-                                          "alpha": preset.alpha, "demos": n_demos,
-                                          "calibration": [preset.calibration_source,
-                                                          preset.calibration_episodes,
-                                                          preset.calibration_holdout],
-                                          # thresholds from policy rollouts follow the policy
-                                          "policy": (policy_identity(preset, task)
-                                                     if preset.calibration_source == "rollouts"
-                                                     else None)},
-              [paths.bundle(kind)]).run(fit_and_export)
+        detector_stage(paths, preset, seed, kind).run(fit_and_export)
+
+
+def _train_detector_on_one_core(paths: TaskPaths, preset: Preset, seed: int, kind: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    train_detectors(paths, preset, seed, [kind])
+
+
+def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int, workers: int) -> None:
+    """Train the detector kinds, side by side in `workers` processes of one thread each.
+
+    The kinds are independent, and their training steps are too small for a second intra-op
+    thread to pay: at paper size the MLP ensemble took 1694 s on Scratch Itch with 2 threads and
+    the machine to itself, against 581 s on Arm Manipulation (also 1000 demonstrations) with
+    1 thread beside another job. A process per core keeps the cores busy on whole models instead.
+    """
+    pending = [k for k in preset.kinds if not detector_stage(paths, preset, seed, k).done()]
+    if workers <= 1 or len(pending) <= 1:
+        train_detectors(paths, preset, seed, list(preset.kinds))
+        return
+    for kind in preset.kinds:
+        if kind not in pending:
+            log(f"{paths.task}/detector-{kind}: up to date, skipped")
+    log(f"{paths.task}: training {len(pending)} detector kinds in {min(workers, len(pending))} processes")
+    context = multiprocessing.get_context("spawn")  # torch's threads do not survive a fork
+    with ProcessPoolExecutor(min(workers, len(pending)), mp_context=context) as pool:
+        futures = [pool.submit(_train_detector_on_one_core, paths, preset, seed, k) for k in pending]
+        try:
+            for future in futures:
+                future.result()
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
 
 
 def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, workers: int,
@@ -445,7 +487,7 @@ def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages:
         return 0
     if stages in ("all", "prepare"):
         for paths in all_paths:
-            prepare_detectors(paths, preset, seed)
+            prepare_detectors(paths, preset, seed, workers)
     if stages == "prepare":
         log(f"prepare done in {time.perf_counter() - started:.0f} s; bundles in {models}")
         return 0
