@@ -63,6 +63,17 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     assert "running" not in "\n".join(l for l in second.stderr.splitlines() if "[benchmark" in l
                                       and "feeding/" in l), second.stderr[-3000:]
 
+    # fewer guarded rollouts: only the guard stages rerun, on the first two test seeds
+    fewer = run_benchmark(workdir, report, "--guard-episodes", "2")
+    assert fewer.returncode == 0, fewer.stderr[-4000:]
+    ran = [l for l in fewer.stderr.splitlines() if "[benchmark" in l and l.endswith(": running")]
+    assert ran and all("feeding/guard-" in l for l in ran), ran
+    summary = json.loads((report / "summary.json").read_text())
+    assert [d["episodes"] for d in summary["results"]["feeding"]["deployment"]] == [2] * len(KINDS)
+    assert summary["preset_values"]["guard_episodes"] == 2
+    bad = run_benchmark(workdir, report, "--guard-episodes", "0")
+    assert bad.returncode != 0 and "--guard-episodes must be at least 1" in bad.stderr
+
     # the policy stages alone: all up to date, so only the policy report is written
     policy = run_benchmark(workdir, report, "--stages", "policy")
     assert policy.returncode == 0, policy.stderr[-4000:]

@@ -257,10 +257,9 @@ def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int, workers: int)
     if workers <= 1 or len(pending) <= 1:
         train_detectors(paths, preset, seed, list(preset.kinds))
         return
-    for kind in preset.kinds:
-        if kind not in pending:
-            log(f"{paths.task}/detector-{kind}: up to date, skipped")
-    log(f"{paths.task}: training {len(pending)} detector kinds in {min(workers, len(pending))} processes")
+    up_to_date = [k for k in preset.kinds if k not in pending]
+    log(f"{paths.task}: training {len(pending)} detector kinds in {min(workers, len(pending))} processes"
+        + (f" ({', '.join(up_to_date)} up to date)" if up_to_date else ""))
     context = multiprocessing.get_context("spawn")  # torch's threads do not survive a fork
     with ProcessPoolExecutor(min(workers, len(pending)), mp_context=context) as pool:
         futures = [pool.submit(_train_detector_on_one_core, paths, preset, seed, k) for k in pending]
@@ -268,8 +267,7 @@ def prepare_detectors(paths: TaskPaths, preset: Preset, seed: int, workers: int)
             for future in futures:
                 future.result()
         except BaseException:
-            for future in futures:
-                future.cancel()
+            pool.shutdown(cancel_futures=True)  # the kinds not yet started are not started
             raise
 
 
@@ -564,6 +562,9 @@ def register(subparsers) -> None:
     p.add_argument("--token-file", help="bearer token for a server that requires one")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--guard-episodes", type=int, metavar="N",
+                   help="guarded rollouts per detector on the first N test seeds (default: the "
+                        "preset's; the paper preset's 200 make 1200 rollouts per task)")
     p.set_defaults(func=_main)
 
 
@@ -572,6 +573,9 @@ def _main(args) -> int:
     unknown = set(tasks) - set(TASK_NAMES)
     if unknown:
         raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(TASK_NAMES)}")
+    if args.guard_episodes is not None and args.guard_episodes < 1:
+        raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
     token = Path(args.token_file).read_text().strip() if args.token_file else None
+    overrides = {"guard_episodes": args.guard_episodes} if args.guard_episodes is not None else None
     return run(tasks, args.preset, args.workdir, args.report, args.stages, args.seed, args.server,
-               args.server_bin, args.workers, token)
+               args.server_bin, args.workers, token, overrides)
