@@ -7,7 +7,11 @@ guarded by; nothing here re-implements a detector. For each detector and each la
 - AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200 (reference §1),
 - the deployed view at the calibrated per-step thresholds: failures stopped (TPR), successes
   wrongly stopped (conformal calibration bounds this by alpha, up to sampling error), mean
-  detection step.
+  detection step,
+- and, per label, the AUROC of the step count alone (`elapsed_steps_auroc`). By the protocol an
+  episode shorter than a milestone contributes its final score, so where failures run longer than
+  successes any score that grows with time separates them late in the episode; a detector at or
+  below this row has shown nothing but episode length.
 
 Outputs: `evaluation.md`, `evaluation.csv`, `evaluation.json`, `roc_<detector>.png` and
 `scores_<detector>.png` (the paper's Fig. 2 analogue: score against the threshold band for a
@@ -66,6 +70,8 @@ class Evaluation:
     label_counts: dict[str, int]
     milestones: list[int] = field(default_factory=lambda: list(MILESTONES))
     results: list[DetectorResult] = field(default_factory=list)
+    # label -> AUROC at each milestone of a score equal to the prefix's step count
+    elapsed_steps_auroc: dict[str, list[float | None]] = field(default_factory=dict)
 
 
 def score_store(client: StopCheckClient, detector: str, store: EpisodeStore,
@@ -88,6 +94,13 @@ def _metric_or_none(fn, labels: np.ndarray, column: np.ndarray) -> float | None:
     if labels.all() or not labels.any():
         return None
     return float(fn(labels, column))
+
+
+def elapsed_steps_auroc(lengths: Sequence[int], labels: dict[str, np.ndarray],
+                        milestones: Sequence[int] = MILESTONES) -> dict[str, list[float | None]]:
+    """AUROC at each milestone of the baseline whose prefix score is its step count."""
+    at = milestone_scores([np.arange(1, n + 1, dtype=np.float64) for n in lengths], milestones)
+    return {label: [_metric_or_none(auroc, y, c) for c in at.T] for label, y in labels.items()}
 
 
 def deployed_view(info: DetectorInfo, labels: np.ndarray,
@@ -121,7 +134,8 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     evaluation = Evaluation(test_store=str(test_path), n_episodes=len(store),
-                            label_counts={k: int(v.sum()) for k, v in labels.items()})
+                            label_counts={k: int(v.sum()) for k, v in labels.items()},
+                            elapsed_steps_auroc=elapsed_steps_auroc([e.length for e in store], labels))
     for name in detectors:
         info = client.get_detector(name)
         scores, stops = score_store(client, name, store)
@@ -164,6 +178,11 @@ def markdown(evaluation: Evaluation) -> str:
         for r in rows:
             lines.append(f"| {r.detector} | FPR@TPR95 | " + " | ".join(map(_fmt, r.fpr_at_tpr95)) + " |")
             lines.append(f"|  | AUROC | " + " | ".join(map(_fmt, r.auroc)) + " |")
+        baseline = evaluation.elapsed_steps_auroc.get(label)
+        if baseline is not None:
+            lines += [f"| elapsed steps (baseline) | AUROC | " + " | ".join(map(_fmt, baseline)) + " |",
+                      "", "The baseline's score is the step count: a method at or below its AUROC "
+                      "separates no better than episode length does."]
         lines += ["", f"### Deployed at the calibrated thresholds (label `{label}`)", "",
                   "| Method | alpha | calibration | stopped positives (TPR) | stopped negatives "
                   "| bound | mean detection step |", "|---|---|---|---|---|---|---|"]
@@ -189,6 +208,8 @@ def write_reports(evaluation: Evaluation, out_dir: Path) -> None:
         for r in evaluation.results:
             writer.writerow([r.label, r.detector, r.kind, "auroc", *r.auroc])
             writer.writerow([r.label, r.detector, r.kind, "fpr_at_tpr95", *r.fpr_at_tpr95])
+        for label, values in evaluation.elapsed_steps_auroc.items():
+            writer.writerow([label, "elapsed_steps", "baseline", "auroc", *values])
 
 
 # -- figures ---------------------------------------------------------------------------------

@@ -151,6 +151,10 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
             cells = [f"{fmt(v)} / {paper_fmt(reference[column][i])}" if reference else fmt(v)
                      for i, v in enumerate(values)]
             lines.append(f"| {kind} ({PAPER_METHOD.get(kind, '?')}) | " + " | ".join(cells) + " |")
+        baseline = evaluation.elapsed_steps_auroc.get("failure")
+        if metric == "auroc" and baseline is not None:
+            lines.append("| elapsed steps (our baseline: the step count as the score) | "
+                         + " | ".join(map(fmt, baseline)) + " |")
     lines += ["", "## Targets", "", "| claim | ours | paper | met |", "|---|---|---|---|"]
     for t in comparison.targets:
         met = verdict(t.met)

@@ -83,3 +83,25 @@ def test_deployed_metrics_at_thresholds():
     assert metrics.false_stop_rate == 0.5
     assert metrics.mean_detection_step == 40.0
     assert (metrics.n_failures, metrics.n_successes) == (3, 2)
+
+
+def test_elapsed_steps_baseline_separates_by_length_alone(tmp_path):
+    from policystop.evaluate import DetectorResult, Evaluation, elapsed_steps_auroc, write_reports
+
+    # failures run to the limit, successes end at step 90 or 120
+    lengths = [200] * 4 + [90, 120] * 3
+    labels = {"failure": np.array([True] * 4 + [False] * 6)}
+    baseline = elapsed_steps_auroc(lengths, labels)["failure"]
+    # steps 20-60: every prefix has the same count, so the baseline is at chance;
+    # step 100: the 90-step successes stop counting at 90; step 150 on: all successes do
+    assert baseline == pytest.approx([0.5, 0.5, 0.5, 0.75, 1.0, 1.0])
+    assert elapsed_steps_auroc(lengths, {"unsafe": np.zeros(10, bool)})["unsafe"] == [None] * 6
+
+    evaluation = Evaluation(test_store="t.zarr", n_episodes=10, label_counts={"failure": 4},
+                            elapsed_steps_auroc={"failure": baseline})
+    evaluation.results.append(DetectorResult("d", "vae", "failure", [0.9] * 6, [0.1] * 6, None))
+    write_reports(evaluation, tmp_path)
+    assert "| elapsed steps (baseline) | AUROC | 0.50 | 0.50 | 0.50 | 0.75 | 1.00 | 1.00 |" in \
+        (tmp_path / "evaluation.md").read_text()
+    assert "failure,elapsed_steps,baseline,auroc,0.5,0.5,0.5,0.75,1.0,1.0" in \
+        (tmp_path / "evaluation.csv").read_text()

@@ -73,3 +73,15 @@ def test_markdown_marks_a_missed_target():
     assert "| 0.60 / 0.80 |" in text and "| 0.50 / 0.01 |" in text
     feeding = comparison_markdown(evaluation, compare(evaluation, "feeding"))
     assert "| 0.60 / 1.00 |" in feeding and "| 0.50 / 0.001 |" in feeding
+
+
+def test_the_elapsed_steps_baseline_is_listed_under_the_auroc_table_only():
+    evaluation = evaluation_with({k: [0.6] * 6 for k in KINDS})
+    assert "elapsed steps" not in comparison_markdown(evaluation, compare(evaluation, "feeding"))
+    evaluation.elapsed_steps_auroc = {"failure": [0.5, 0.5, 0.5, 0.75, 1.0, 1.0],
+                                      "unsafe": [0.1] * 6}
+    text = comparison_markdown(evaluation, compare(evaluation, "feeding"))
+    row = "| elapsed steps (our baseline: the step count as the score) | 0.50 | 0.50 | 0.50 | 0.75 | 1.00 | 1.00 |"
+    assert text.count(row) == 1 and text.index(row) < text.index("## FPR@TPR95")
+    # a baseline is no method: it takes no part in the targets
+    assert [t.met for t in compare(evaluation, "feeding").targets] == [False, False]
