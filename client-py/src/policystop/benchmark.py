@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import platform
@@ -78,7 +79,7 @@ PRESETS = {
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
                     # Test success at 6000 / 12000 iterations: bed bathing 23.0 / 43.5 %, arm
-                    # manipulation 33.5 / 78.0 % (12000 take ~21 min with 2 threads).
+                    # manipulation 33.5 / 78.0 % (12000 took 31 min with 2 threads on bed bathing).
                     policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
                                   "arm_manipulation": 12000},
                     # Scratch itch executes 2 planned actions per call (closer to contact
@@ -369,7 +370,8 @@ def write_deployment(rows: list, out: Path) -> None:
         lines.append(f"| {r.detector} | {r.episodes} | {pct(r.success)} | {pct(r.failure)} | "
                      f"{pct(r.stopped)} | {pct(r.unguarded_success)} / {pct(r.unguarded_failure)} | "
                      f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | {r.successes_lost} | "
-                     f"{r.fail_closed_stops} | {r.mean_stop_step:.1f} |")
+                     f"{r.fail_closed_stops} | "
+                     + ("–" if math.isnan(r.mean_stop_step) else f"{r.mean_stop_step:.1f}") + " |")
     (out / "deployment.md").write_text("\n".join(lines) + "\n")
 
 
