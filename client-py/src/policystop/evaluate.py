@@ -135,7 +135,7 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
     out_dir.mkdir(parents=True, exist_ok=True)
     evaluation = Evaluation(test_store=str(test_path), n_episodes=len(store),
                             label_counts={k: int(v.sum()) for k, v in labels.items()},
-                            elapsed_steps_auroc=elapsed_steps_auroc([e.length for e in store], labels))
+                            elapsed_steps_auroc=elapsed_steps_auroc(store.meta("length"), labels))
     for name in detectors:
         info = client.get_detector(name)
         scores, stops = score_store(client, name, store)
