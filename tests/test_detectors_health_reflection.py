@@ -42,8 +42,9 @@ def assert_matches_manifest(info, fixtures):
         assert info.calibration is None
         return
     c, m = info.calibration, manifest.calibration
-    assert (c.method, c.alpha, c.n_episodes, c.source) == (m.method, m.alpha, m.n_episodes,
-                                                            m.source)
+    assert m.n_conformal is not None  # so that the comparison below shows the field crossing
+    assert (c.method, c.alpha, c.n_episodes, c.n_conformal, c.source) == (
+        m.method, m.alpha, m.n_episodes, m.n_conformal, m.source)
     np.testing.assert_array_equal(np.float32(c.thresholds), np.float32(m.thresholds))
 
 

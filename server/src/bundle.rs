@@ -38,6 +38,9 @@ pub struct Calibration {
     pub n_episodes: u32,
     pub source: String,
     pub thresholds: Vec<f32>,
+    /// Episodes of `n_episodes` that set the conformal quantile; absent in older bundles.
+    #[serde(default)]
+    pub n_conformal: Option<u32>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -96,6 +99,11 @@ impl Manifest {
             }
             if !(cal.alpha > 0.0 && cal.alpha < 1.0) {
                 return invalid(format!("alpha {} outside (0, 1)", cal.alpha));
+            }
+            if let Some(n) = cal.n_conformal {
+                if n == 0 || n > cal.n_episodes {
+                    return invalid(format!("n_conformal {n} outside 1..={}", cal.n_episodes));
+                }
             }
         }
         Ok(())
@@ -223,6 +231,25 @@ mod tests {
         let m = Manifest::parse(&manifest_json(cal), Path::new("m")).unwrap();
         assert_eq!(m.threshold(2), Some(3.0));
         assert_eq!(m.threshold(4), None);
+    }
+
+    #[test]
+    fn conformal_count_is_optional_but_must_fit_the_calibration() {
+        let cal = |extra: &str| {
+            format!(
+                r#", "calibration": {{"method": "functional_conformal", "alpha": 0.1,
+                     "n_episodes": 20, "source": "rollouts", "thresholds": [1, 2, 3, 4]{extra}}}"#
+            )
+        };
+        let older = Manifest::parse(&manifest_json(&cal("")), Path::new("m")).unwrap();
+        assert_eq!(older.calibration.unwrap().n_conformal, None);
+        let m = Manifest::parse(&manifest_json(&cal(r#", "n_conformal": 10"#)), Path::new("m")).unwrap();
+        assert_eq!(m.calibration.unwrap().n_conformal, Some(10));
+        for bad in ["0", "21"] {
+            let err = Manifest::parse(&manifest_json(&cal(&format!(r#", "n_conformal": {bad}"#))), Path::new("m"))
+                .unwrap_err();
+            assert!(err.to_string().contains(&format!("n_conformal {bad} outside 1..=20")), "{err}");
+        }
     }
 
     #[test]

@@ -118,6 +118,7 @@ pub fn detector_info(d: &Detector) -> pb::DetectorInfo {
             n_episodes: c.n_episodes,
             source: c.source.clone(),
             thresholds: c.thresholds.clone(),
+            n_conformal: c.n_conformal.unwrap_or(0),
         }),
         module_sha256: m.module_sha256.clone(),
         torch_version: m.torch_version.clone(),

@@ -299,6 +299,7 @@ mod tests {
                     n_episodes: 20,
                     source: "demonstrations".into(),
                     thresholds,
+                    n_conformal: Some(10),
                 }),
             },
             module: ScoringModule::new(module, 2, 1),

@@ -48,6 +48,7 @@ fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
                 n_episodes: 10,
                 source: "fuzz".into(),
                 thresholds,
+                n_conformal: Some(10),
             }),
         },
         module: ScoringModule::new(module, OBS_DIM, ACT_DIM),

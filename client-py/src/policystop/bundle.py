@@ -36,6 +36,9 @@ class Calibration:
     n_episodes: int
     source: str
     thresholds: list[float]
+    # Of n_episodes, those that set the conformal quantile (the rest fit the band). Bundles made
+    # before this field existed lack it; the false-stop bound then counts the test sample only.
+    n_conformal: int | None = None
 
     def validate(self, max_horizon: int) -> None:
         if self.source not in CALIBRATION_SOURCES:
@@ -47,6 +50,8 @@ class Calibration:
                 f"{len(self.thresholds)} thresholds for a horizon of {max_horizon} steps")
         if not all(math.isfinite(t) for t in self.thresholds):
             raise BundleError("thresholds must be finite")
+        if self.n_conformal is not None and not 1 <= self.n_conformal <= self.n_episodes:
+            raise BundleError(f"n_conformal {self.n_conformal} outside 1..={self.n_episodes}")
 
 
 @dataclass

@@ -42,8 +42,13 @@ class CalibrationError(ValueError):
 
 
 def min_conformal_episodes(alpha: float) -> int:
-    """The smallest n with ceil((n+1)(1-alpha)) <= n."""
+    """The smallest n with conformal_rank(n, alpha) <= n."""
     return math.ceil(1.0 / alpha - 1.0 - 1e-9)
+
+
+def conformal_rank(n_conformal: int, alpha: float) -> int:
+    """k: the thresholds sit at the k-th smallest of the n conformal residuals."""
+    return math.ceil((n_conformal + 1) * (1 - alpha))
 
 
 def split_sizes(n_total: int, band_fraction: float) -> tuple[int, int]:
@@ -92,11 +97,10 @@ def functional_conformal(episode_scores: Sequence[np.ndarray], alpha: float, hor
     order = np.random.default_rng(seed).permutation(n_total)
     mu, sigma = band([episode_scores[i] for i in order[:n_band]], horizon)
     residuals = np.sort(nonconformity([episode_scores[i] for i in order[n_band:]], mu, sigma))
-    rank = math.ceil((n_conformal + 1) * (1 - alpha))
-    h = residuals[rank - 1]
+    h = residuals[conformal_rank(n_conformal, alpha) - 1]
     thresholds = mu + h * sigma
     return Calibration(method=METHOD, alpha=alpha, n_episodes=n_total, source=source,
-                       thresholds=[float(x) for x in thresholds])
+                       thresholds=[float(x) for x in thresholds], n_conformal=n_conformal)
 
 
 def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory], alpha: float,

@@ -172,6 +172,8 @@ class CalibrationInfo:
     n_episodes: int
     source: str
     thresholds: tuple[float, ...]
+    # Episodes that set the conformal quantile; None where the bundle does not say.
+    n_conformal: int | None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,7 +196,8 @@ class DetectorInfo:
         if info.HasField("calibration"):
             c = info.calibration
             calibration = CalibrationInfo(method=c.method, alpha=c.alpha, n_episodes=c.n_episodes,
-                                          source=c.source, thresholds=tuple(c.thresholds))
+                                          source=c.source, thresholds=tuple(c.thresholds),
+                                          n_conformal=c.n_conformal or None)
         aggregation = pb.Aggregation.Name(info.aggregation).removeprefix("AGGREGATION_").lower()
         return cls(name=info.name, kind=info.kind, obs_dim=info.obs_dim, act_dim=info.act_dim,
                    max_horizon=info.max_horizon, aggregation=aggregation, calibration=calibration,

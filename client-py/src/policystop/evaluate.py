@@ -28,7 +28,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import betabinom, binom
 
+from policystop.calibrate import conformal_rank
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
 from policystop.metrics import MILESTONES, auroc, fpr_at_tpr, milestone_scores, roc_curve
@@ -43,10 +45,12 @@ REQUEST_EPISODES = 50
 class DeployedView:
     alpha: float
     n_calibration: int
+    # Of n_calibration, the episodes that set the conformal quantile (None: the bundle does not say).
+    n_conformal: int | None
     calibration_source: str
     tpr: float
     false_stop_rate: float
-    # alpha plus two binomial standard errors on this test set's successes.
+    # See false_stop_bound().
     false_stop_bound: float
     mean_detection_step: float
     n_positive: int
@@ -103,6 +107,34 @@ def elapsed_steps_auroc(lengths: Sequence[int], labels: dict[str, np.ndarray],
     return {label: [_metric_or_none(auroc, y, c) for c in at.T] for label, y in labels.items()}
 
 
+BOUND_QUANTILE = 0.975
+BOUND_NOTE = ("bound: the 97.5 % quantile of the wrongly stopped share for successes exchangeable "
+              "with the calibration episodes, counting the sampling of both the conformal episodes "
+              "and this test set's successes (the test set's alone where a bundle does not state "
+              "its conformal count). Calibrated on demonstrations, the policy's successes need not "
+              "be exchangeable with them.")
+
+
+def false_stop_bound(alpha: float, n_negative: int, n_conformal: int | None) -> float:
+    """The 97.5 % quantile of the rate of wrongly stopped successes among `n_negative`, for
+    successes exchangeable with the calibration episodes.
+
+    Both samples vary: the thresholds sit at the k-th smallest of n conformal residuals, so the
+    chance that a new success crosses them is Beta(n + 1 - k, k), and the count of crossings among
+    the test's successes is beta-binomial. Counting the test sample alone (binomial at alpha)
+    understates the spread when n is small: at n = 25, alpha 0.05 and 87 successes the bound is
+    13/87 = 0.15, where the binomial one is 9/87 = 0.10. A bundle that does not state n falls back
+    to that binomial bound."""
+    if n_negative == 0:
+        return float("nan")
+    if n_conformal:
+        k = conformal_rank(n_conformal, alpha)
+        count = betabinom.ppf(BOUND_QUANTILE, n_negative, n_conformal + 1 - k, k)
+    else:
+        count = binom.ppf(BOUND_QUANTILE, n_negative, alpha)
+    return float(count) / n_negative
+
+
 def deployed_view(info: DetectorInfo, labels: np.ndarray,
                   stops: Sequence[int | None]) -> DeployedView | None:
     if info.calibration is None:
@@ -113,13 +145,13 @@ def deployed_view(info: DetectorInfo, labels: np.ndarray,
     caught = stopped & positives
     alpha = info.calibration.alpha
     n_neg = int(negatives.sum())
-    bound = alpha + 2.0 * math.sqrt(alpha * (1 - alpha) / max(n_neg, 1))
+    n_conformal = info.calibration.n_conformal
     return DeployedView(
-        alpha=alpha, n_calibration=info.calibration.n_episodes,
+        alpha=alpha, n_calibration=info.calibration.n_episodes, n_conformal=n_conformal,
         calibration_source=info.calibration.source,
         tpr=float(caught.sum() / max(int(positives.sum()), 1)),
         false_stop_rate=float((stopped & negatives).sum() / max(n_neg, 1)),
-        false_stop_bound=bound,
+        false_stop_bound=false_stop_bound(alpha, n_neg, n_conformal),
         mean_detection_step=float(at[caught].mean()) if caught.any() else float("nan"),
         n_positive=int(positives.sum()), n_negative=n_neg)
 
@@ -179,7 +211,7 @@ def markdown(evaluation: Evaluation) -> str:
             lines.append(f"| {r.detector} | FPR@TPR95 | " + " | ".join(map(_fmt, r.fpr_at_tpr95)) + " |")
             lines.append(f"|  | AUROC | " + " | ".join(map(_fmt, r.auroc)) + " |")
         baseline = evaluation.elapsed_steps_auroc.get(label)
-        if baseline is not None:
+        if baseline is not None and any(v is not None for v in baseline):
             lines += [f"| elapsed steps (baseline) | AUROC | " + " | ".join(map(_fmt, baseline)) + " |",
                       "", "The baseline's score is the step count: a method at or below its AUROC "
                       "separates no better than episode length does."]
@@ -191,10 +223,13 @@ def markdown(evaluation: Evaluation) -> str:
             if d is None:
                 lines.append(f"| {r.detector} | uncalibrated | | | | | |")
                 continue
-            lines.append(f"| {r.detector} | {d.alpha:g} | {d.n_calibration} {d.calibration_source} "
+            conformal = f" ({d.n_conformal} conformal)" if d.n_conformal else ""
+            lines.append(f"| {r.detector} | {d.alpha:g} | {d.n_calibration} {d.calibration_source}{conformal} "
                          f"| {_fmt(d.tpr)} of {d.n_positive} | {_fmt(d.false_stop_rate)} of "
                          f"{d.n_negative} | {_fmt(d.false_stop_bound)} | {_fmt(d.mean_detection_step, 1)} |")
-        lines.append("")
+        lines += ["", BOUND_NOTE if label == "failure" else
+                  "bound: as under `failure`, for this label's negatives. It holds for successes "
+                  "only; negatives that failed safely may rightly be stopped.", ""]
     return "\n".join(lines)
 
 

@@ -198,7 +198,8 @@ def serve_grpcio(models: Path, listen: str, threads: int, max_workers: int) -> N
             aggregation=(pb.AGGREGATION_RUNNING_MAX if m.aggregation == "running_max"
                          else pb.AGGREGATION_INSTANTANEOUS),
             calibration=pb.Calibration(method=cal.method, alpha=cal.alpha, n_episodes=cal.n_episodes,
-                                       source=cal.source, thresholds=cal.thresholds) if cal else None,
+                                       source=cal.source, thresholds=cal.thresholds,
+                                       n_conformal=cal.n_conformal or 0) if cal else None,
             module_sha256=m.module_sha256, torch_version=m.torch_version,
             schema_version=m.schema_version)
 

@@ -150,7 +150,10 @@ def test_detector_info_from_proto():
                                              source="rollouts", thresholds=[1.0, 2.0]))
     converted = DetectorInfo.from_proto(info)
     assert converted.aggregation == "instantaneous"
-    assert converted.calibration == CalibrationInfo("m", 0.05, 9, "rollouts", (1.0, 2.0))
+    # An older server or bundle sends no conformal count: 0 on the wire, None here.
+    assert converted.calibration == CalibrationInfo("m", 0.05, 9, "rollouts", (1.0, 2.0), None)
+    info.calibration.n_conformal = 5
+    assert DetectorInfo.from_proto(info).calibration.n_conformal == 5
     assert isinstance(converted, DetectorInfo) and not isinstance(converted, Decision)
 
 

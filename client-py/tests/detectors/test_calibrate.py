@@ -10,6 +10,7 @@ from synthetic_episodes import episodes
 from policystop.bundle import load_bundle, read_manifest
 from policystop.calibrate import (CalibrationError, band, calibrate_bundle, functional_conformal,
                                   min_conformal_episodes)
+from policystop.evaluate import false_stop_bound
 from policystop.metrics import stop_steps
 
 HORIZON = 200
@@ -80,3 +81,23 @@ def test_calibrate_bundle_writes_the_manifest(trained, tmp_path):
     # held-out successes are mostly not stopped at their own thresholds
     scores = [trained["mlp_ensemble"].score_prefixes(e) for e in held_out]
     assert np.mean(stop_steps(scores, calibration.thresholds) >= 0) <= 0.5
+
+
+def test_false_stop_bound_covers_the_spread_of_calibration_and_test_samples():
+    """Over repeated calibrations, a test set's wrongly stopped share exceeds the deployed bound
+    about 2.5 % of the time; the test-sample-only (binomial) bound is exceeded far more often,
+    because 20 conformal episodes leave the thresholds themselves uncertain."""
+    rng = np.random.default_rng(1)
+    alpha, n_total, n_test, draws = 0.1, 40, 100, 400
+    rates = []
+    for draw in range(draws):
+        calibration = functional_conformal(successful_scores(rng, n_total), alpha, HORIZON,
+                                           "rollouts", seed=draw)
+        test = successful_scores(rng, n_test)
+        rates.append(np.mean(stop_steps(test, calibration.thresholds) >= 0))
+    assert calibration.n_conformal == 20
+    bound = false_stop_bound(alpha, n_test, calibration.n_conformal)
+    test_only = false_stop_bound(alpha, n_test, None)
+    assert bound > test_only
+    assert np.mean(np.array(rates) > bound) <= 0.05
+    assert np.mean(np.array(rates) > test_only) >= 0.08
