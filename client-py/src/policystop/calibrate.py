@@ -28,6 +28,7 @@ import os
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.stats import beta
 
 from policystop.bundle import CALIBRATION_SOURCES, Calibration, load_bundle, set_calibration
 from policystop.detectors.base import score_episodes
@@ -49,6 +50,14 @@ def min_conformal_episodes(alpha: float) -> int:
 def conformal_rank(n_conformal: int, alpha: float) -> int:
     """k: the thresholds sit at the k-th smallest of the n conformal residuals."""
     return math.ceil((n_conformal + 1) * (1 - alpha))
+
+
+def false_stop_probability(n_conformal: int, alpha: float):
+    """The distribution (scipy, frozen) of the chance that a new exchangeable success crosses the
+    thresholds, over the draw of the n conformal episodes: Beta(n + 1 - k, k), k the rank. Its
+    mean 1 - k / (n + 1) is at most alpha; its spread is what a small calibration set costs."""
+    k = conformal_rank(n_conformal, alpha)
+    return beta(n_conformal + 1 - k, k)
 
 
 def split_sizes(n_total: int, band_fraction: float) -> tuple[int, int]:

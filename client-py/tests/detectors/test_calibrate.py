@@ -8,8 +8,8 @@ import pytest
 from synthetic_episodes import episodes
 
 from policystop.bundle import load_bundle, read_manifest
-from policystop.calibrate import (CalibrationError, band, calibrate_bundle, functional_conformal,
-                                  min_conformal_episodes)
+from policystop.calibrate import (CalibrationError, band, calibrate_bundle, false_stop_probability,
+                                  functional_conformal, min_conformal_episodes)
 from policystop.evaluate import false_stop_bound
 from policystop.metrics import stop_steps
 
@@ -38,6 +38,7 @@ def test_false_stop_rate_is_alpha_over_repeated_draws():
     # conformal: E[rate] = 1 - ceil((n+1)(1-alpha))/(n+1) = 2/21 for n = 20,
     # which lies in [alpha - 1/(n+1), alpha]: neither too many stops nor needlessly few
     expected = 1 - math.ceil(21 * (1 - alpha)) / 21
+    assert false_stop_probability(20, alpha).mean() == pytest.approx(expected)
     slack = 3 * np.std(rates) / np.sqrt(draws)
     assert np.mean(rates) <= alpha + slack
     assert abs(np.mean(rates) - expected) <= slack + 0.005

@@ -41,10 +41,17 @@ def test_train_then_calibrate(tmp_path, capsys):
 
     assert run(["calibrate", "--bundles", str(models), "--episodes", str(held_out),
                 "--source", "rollouts", "--alpha", "0.2"]) == 0
+    printed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    # 20 successes: 10 band + 10 conformal; rank ceil(11 * 0.8) = 9, so the chance that a new
+    # success is stopped is Beta(2, 9): mean 2/11, and its 97.5 % quantile well above alpha
+    assert [(p["n_conformal"], round(p["false_stop_chance_mean"], 4)) for p in printed] == \
+        [(10, round(2 / 11, 4))] * 2
+    assert 0.4 < printed[0]["false_stop_chance_q975"] < 0.5
     for kind in ("mlp_ensemble", "tranad"):
         module, manifest = load_bundle(models / kind)
         assert manifest.calibration.source == "rollouts"
         assert manifest.calibration.n_episodes == 20
+        assert manifest.calibration.n_conformal == 10
         assert np.isfinite(manifest.calibration.thresholds).all()
 
     with pytest.raises(ValueError, match="conformal episodes"):

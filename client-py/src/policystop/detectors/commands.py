@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from policystop.bundle import CALIBRATION_SOURCES, MANIFEST_FILE
-from policystop.calibrate import calibrate_bundle
+from policystop.calibrate import calibrate_bundle, false_stop_probability
 from policystop.data import EpisodeStore
 from policystop.detectors import KINDS, Trajectory, make_detector, split_train_val
 
@@ -96,8 +96,12 @@ def calibrate_bundles(args: argparse.Namespace) -> int:
     for bundle in bundles:
         calibration = calibrate_bundle(bundle, episodes, args.alpha, args.source,
                                        args.band_fraction, args.seed)
+        chance = false_stop_probability(calibration.n_conformal, calibration.alpha)
         print(json.dumps(dict(bundle=str(bundle), alpha=calibration.alpha,
                               source=calibration.source, n_episodes=calibration.n_episodes,
+                              n_conformal=calibration.n_conformal,
+                              false_stop_chance_mean=float(chance.mean()),
+                              false_stop_chance_q975=float(chance.ppf(0.975)),
                               threshold_first=calibration.thresholds[0],
                               threshold_last=calibration.thresholds[-1])), flush=True)
     return 0
