@@ -12,6 +12,8 @@ import pytest
 
 from conftest import SERVER_BIN
 
+from policystop.calibrate import false_stop_limit
+
 KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
 
 
@@ -53,10 +55,17 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     assert [d["episodes"] for d in deployment] == [3] * len(KINDS)
     for d in deployment:
         assert abs(d["success"] + d["failure"] + d["stopped"] - 1.0) < 1e-9
-    for kind in KINDS:
+    for kind, d in zip(KINDS, deployment):
         manifest = json.loads((workdir / "models" / f"feeding-{kind}" / "manifest.json").read_text())
-        assert manifest["calibration"]["source"] == "demonstrations"
-        assert len(manifest["calibration"]["thresholds"]) == 200
+        calibration = manifest["calibration"]
+        assert calibration["source"] == "demonstrations"
+        assert len(calibration["thresholds"]) == 200
+        assert 1 <= calibration["n_conformal"] < calibration["n_episodes"]
+        # the false-stop limit comes from the served calibration, on the successes guarded
+        assert d["detector"] == f"feeding-{kind}"
+        assert d["unguarded_successes"] == round(3 * d["unguarded_success"])
+        assert d["successes_lost_limit"] == false_stop_limit(
+            calibration["alpha"], d["unguarded_successes"], calibration["n_conformal"])
 
     second = run_benchmark(workdir, report)
     assert second.returncode == 0, second.stderr[-4000:]

@@ -286,6 +286,8 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
     with StopCheckClient(server, token=token) as client:
         log(f"{task}: ScoreEpisodes on {paths.test}")
         evaluation = evaluate(client, names, paths.test, task_report)
+        # as the server serves them: the calibration the guard will stop by
+        calibrations = {name: client.get_detector(name).calibration for name in names}
     comparison = write_comparison(evaluation, task, task_report)
     unguarded = EpisodeStore(paths.test)
     seeds = [int(s) for s in unguarded.meta("seed")[:preset.guard_episodes]]
@@ -295,7 +297,8 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
         Stage(paths, f"guard-{kind}", {"seeds": seeds, "server_bundle": bundle_hash(paths.bundle(kind))},
               [paths.guarded(kind)]).run(lambda settings=settings, kind=kind: guarded_rollouts(
                   paths.policy, task, settings, seeds, paths.guarded(kind), workers=workers))
-        rows.append(deployment_row(settings.detector, EpisodeStore(paths.guarded(kind)), unguarded))
+        rows.append(deployment_row(settings.detector, EpisodeStore(paths.guarded(kind)), unguarded,
+                                   calibrations[settings.detector]))
     write_deployment(rows, task_report)
     demonstration_figure(paths, preset, server, task_report, token)
     return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows],
@@ -361,6 +364,7 @@ def write_deployment(rows: list, out: Path) -> None:
         writer.writeheader()
         writer.writerows(asdict(r) for r in rows)
     pct = lambda x: f"{100 * x:.1f}%"  # noqa: E731
+    limit = lambda r: "" if r.successes_lost_limit is None else f" (limit {r.successes_lost_limit})"  # noqa: E731
     lines = ["# Guarded rollouts (StopCheck in the control loop)", "",
              "| Detector | episodes | success | failure | stopped | unguarded success / failure "
              "| stops before the first unsafe event | successes lost to false stops "
@@ -369,9 +373,14 @@ def write_deployment(rows: list, out: Path) -> None:
     for r in rows:
         lines.append(f"| {r.detector} | {r.episodes} | {pct(r.success)} | {pct(r.failure)} | "
                      f"{pct(r.stopped)} | {pct(r.unguarded_success)} / {pct(r.unguarded_failure)} | "
-                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | {r.successes_lost} | "
+                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | {r.successes_lost} of "
+                     f"{r.unguarded_successes}{limit(r)} | "
                      f"{r.fail_closed_stops} | "
                      + ("–" if math.isnan(r.mean_stop_step) else f"{r.mean_stop_step:.1f}") + " |")
+    lines += ["", "Successes lost: unguarded successes of the same seeds that the guard stopped. Limit: "
+              "the most that the calibration allows on that many successes, the 97.5 % quantile "
+              "counting the sampling of the conformal episodes and of these successes "
+              "(`calibrate.false_stop_limit`)."]
     (out / "deployment.md").write_text("\n".join(lines) + "\n")
 
 

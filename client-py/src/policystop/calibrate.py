@@ -28,7 +28,7 @@ import os
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.stats import beta
+from scipy.stats import beta, betabinom, binom
 
 from policystop.bundle import CALIBRATION_SOURCES, Calibration, load_bundle, set_calibration
 from policystop.detectors.base import score_episodes
@@ -58,6 +58,22 @@ def false_stop_probability(n_conformal: int, alpha: float):
     mean 1 - k / (n + 1) is at most alpha; its spread is what a small calibration set costs."""
     k = conformal_rank(n_conformal, alpha)
     return beta(n_conformal + 1 - k, k)
+
+
+def false_stop_limit(alpha: float, n_successes: int, n_conformal: int | None,
+                     quantile: float = 0.975) -> int:
+    """The `quantile` of how many of `n_successes` new successes, exchangeable with the
+    calibration episodes, the thresholds stop.
+
+    Both samples vary: a new success crosses the thresholds with the chance
+    `false_stop_probability` (Beta(n + 1 - k, k)), so the count is beta-binomial. Counting the
+    test sample alone (binomial at alpha) understates the spread when n is small: at n = 25,
+    alpha 0.05 and 87 successes the limit is 13, where the binomial one is 9. A bundle that does
+    not state n falls back to that binomial limit."""
+    if n_conformal:
+        k = conformal_rank(n_conformal, alpha)
+        return int(betabinom.ppf(quantile, n_successes, n_conformal + 1 - k, k))
+    return int(binom.ppf(quantile, n_successes, alpha))
 
 
 def split_sizes(n_total: int, band_fraction: float) -> tuple[int, int]:

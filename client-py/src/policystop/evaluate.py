@@ -28,9 +28,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import betabinom, binom
 
-from policystop.calibrate import conformal_rank
+from policystop.calibrate import false_stop_limit
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
 from policystop.metrics import MILESTONES, auroc, fpr_at_tpr, milestone_scores, roc_curve
@@ -107,7 +106,6 @@ def elapsed_steps_auroc(lengths: Sequence[int], labels: dict[str, np.ndarray],
     return {label: [_metric_or_none(auroc, y, c) for c in at.T] for label, y in labels.items()}
 
 
-BOUND_QUANTILE = 0.975
 BOUND_NOTE = ("bound: the 97.5 % quantile of the wrongly stopped share for successes exchangeable "
               "with the calibration episodes, counting the sampling of both the conformal episodes "
               "and this test set's successes (the test set's alone where a bundle does not state "
@@ -116,23 +114,10 @@ BOUND_NOTE = ("bound: the 97.5 % quantile of the wrongly stopped share for succe
 
 
 def false_stop_bound(alpha: float, n_negative: int, n_conformal: int | None) -> float:
-    """The 97.5 % quantile of the rate of wrongly stopped successes among `n_negative`, for
-    successes exchangeable with the calibration episodes.
-
-    Both samples vary: the thresholds sit at the k-th smallest of n conformal residuals, so the
-    chance that a new success crosses them is Beta(n + 1 - k, k), and the count of crossings among
-    the test's successes is beta-binomial. Counting the test sample alone (binomial at alpha)
-    understates the spread when n is small: at n = 25, alpha 0.05 and 87 successes the bound is
-    13/87 = 0.15, where the binomial one is 9/87 = 0.10. A bundle that does not state n falls back
-    to that binomial bound."""
+    """`calibrate.false_stop_limit` as a share of the `n_negative` successes."""
     if n_negative == 0:
         return float("nan")
-    if n_conformal:
-        k = conformal_rank(n_conformal, alpha)
-        count = betabinom.ppf(BOUND_QUANTILE, n_negative, n_conformal + 1 - k, k)
-    else:
-        count = binom.ppf(BOUND_QUANTILE, n_negative, alpha)
-    return float(count) / n_negative
+    return false_stop_limit(alpha, n_negative, n_conformal) / n_negative
 
 
 def deployed_view(info: DetectorInfo, labels: np.ndarray,

@@ -26,7 +26,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from policystop.client import Decision, StopCheckClient
+from policystop.calibrate import false_stop_limit
+from policystop.client import CalibrationInfo, Decision, StopCheckClient
 from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
@@ -161,14 +162,19 @@ class DeploymentRow:
     # unguarded rollout, out of the unguarded rollouts that had one.
     stopped_before_unsafe: int
     unguarded_unsafe: int
-    # Unguarded successes that the guard stopped (false stops).
+    # Unguarded successes that the guard stopped (false stops), of how many.
     successes_lost: int
+    unguarded_successes: int
+    # The most false stops the calibration allows on that many successes (97.5 % quantile,
+    # calibrate.false_stop_limit); None for an uncalibrated detector.
+    successes_lost_limit: int | None
     # Stops that came from the client failing closed rather than from a score.
     fail_closed_stops: int
     mean_stop_step: float
 
 
-def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore) -> DeploymentRow:
+def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore,
+                   calibration: CalibrationInfo | None) -> DeploymentRow:
     by_seed = {int(s): i for i, s in enumerate(unguarded.meta("seed"))}
     success = np.asarray(guarded.meta("success"), bool)
     stopped = np.asarray(guarded.meta("stopped"), bool)
@@ -191,5 +197,8 @@ def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore
         stopped_before_unsafe=before_unsafe,
         unguarded_unsafe=sum(u is not None for u in ug_first_unsafe),
         successes_lost=int((stopped & ug_success).sum()),
+        unguarded_successes=int(ug_success.sum()),
+        successes_lost_limit=None if calibration is None else false_stop_limit(
+            calibration.alpha, int(ug_success.sum()), calibration.n_conformal),
         fail_closed_stops=int(np.asarray(guarded.meta("fail_closed"), bool).sum()),
         mean_stop_step=float(np.mean(stop_step[stopped])) if stopped.any() else float("nan"))
