@@ -71,8 +71,8 @@ def false_stop_limit(alpha: float, n_successes: int, n_conformal: int | None,
     alpha 0.05 and 87 successes the limit is 13, where the binomial one is 9. A bundle that does
     not state n falls back to that binomial limit."""
     if n_conformal:
-        k = conformal_rank(n_conformal, alpha)
-        return int(betabinom.ppf(quantile, n_successes, n_conformal + 1 - k, k))
+        chance = false_stop_probability(n_conformal, alpha)
+        return int(betabinom.ppf(quantile, n_successes, *chance.args))
     return int(binom.ppf(quantile, n_successes, alpha))
 
 
