@@ -132,14 +132,20 @@ def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_
                           "--score-every", str(k))
     try:
         obs, act = mb.normal_episode(lever_models.statistics, seed=7, length=T)
+        # one after the other, so the sessions open in this order: phases 0, 1, 2 (mod k)
         (inst,) = run_sessions(server.target, mb.INST, [(obs, act)], "every-inst")
         (windowed,) = run_sessions(server.target, WINDOWED, [(obs, act)], "every-win")
+        (inst_phase2,) = run_sessions(server.target, mb.INST, [(obs, act)], "every-inst-2")
     finally:
         server.stop()
     expected = mb.reference_scores(lever_models.bundle(mb.INST), obs, act)
     for t in range(T):
         scored = t - t % k
         assert inst[t] == pytest.approx(expected[scored], rel=1e-5, abs=1e-5), t
+    # the third session's phase 2 scores steps 0, 1, 4, 7, ...: (t + 2) % k == 0
+    for t in range(T):
+        scored = 0 if t == 0 else t - (t + 2) % k
+        assert inst_phase2[t] == pytest.approx(expected[scored], rel=1e-5, abs=1e-5), t
     # a detector with a receptive field is cheap per step: always scored
     np.testing.assert_allclose(windowed, mb.reference_scores(lever_models.bundle(WINDOWED), obs, act),
                                rtol=1e-5, atol=1e-5)

@@ -258,7 +258,9 @@ fn open_session(
     }
     let claim = state.sessions.claim(&open.episode_id)?;
     let max_steps = state.session_config.max_episode_steps.unwrap_or(usize::MAX);
-    let session = Session::new(detector, max_steps).with_score_every(state.session_config.score_every);
+    let every = state.session_config.score_every;
+    let phase = (claim.ordinal() % every.max(1) as u64) as usize;
+    let session = Session::new(detector, max_steps).with_score_every(every, phase);
     Ok((session, claim))
 }
 

@@ -55,6 +55,7 @@ pub struct Session {
     aggregate: Option<f32>,
     stopped: Option<(StopReason, u32)>,
     score_every: usize,
+    score_phase: usize,
 }
 
 impl Session {
@@ -70,15 +71,26 @@ impl Session {
             aggregate: None,
             stopped: None,
             score_every: 1,
+            score_phase: 0,
         }
     }
 
-    /// Scores a detector that needs the whole prefix only at steps 0, k, 2k, ...; the steps in
-    /// between repeat the last score (against their own threshold). Detectors with a receptive
-    /// field are cheap per step and always scored.
-    pub fn with_score_every(mut self, k: usize) -> Self {
+    /// Scores a detector that needs the whole prefix only at step 0 and at the steps i with
+    /// (i + phase) % k == 0; the steps in between repeat the last score (against their own
+    /// threshold). Sessions that open together would otherwise all score on the same control
+    /// period, so the service gives consecutive sessions consecutive phases and their full
+    /// passes spread evenly over the k periods. Detectors with a receptive field are cheap per
+    /// step and always scored.
+    pub fn with_score_every(mut self, k: usize, phase: usize) -> Self {
         self.score_every = k.max(1);
+        self.score_phase = phase % self.score_every;
         self
+    }
+
+    fn skips_scoring(&self, index: usize) -> bool {
+        self.score_every > 1
+            && self.aggregate.is_some()
+            && !(index + self.score_phase).is_multiple_of(self.score_every)
     }
 
     pub fn detector(&self) -> &Arc<Detector> {
@@ -136,7 +148,7 @@ impl Session {
         self.act.extend_from_slice(&step.action);
         self.len += 1;
         let index = self.len - 1;
-        if window.is_none() && self.score_every > 1 && self.aggregate.is_some() && !index.is_multiple_of(self.score_every) {
+        if window.is_none() && self.skips_scoring(index) {
             return None;
         }
         let start = match window {
@@ -225,31 +237,40 @@ impl Session {
 
 /// The episode ids of all open sessions, bounded in number.
 pub struct SessionTable {
-    open: Mutex<HashSet<String>>,
+    open: Mutex<OpenSessions>,
     max_sessions: usize,
+}
+
+struct OpenSessions {
+    ids: HashSet<String>,
+    /// Sessions claimed since the server started: the next claim's ordinal.
+    claimed: u64,
 }
 
 impl SessionTable {
     pub fn new(max_sessions: usize) -> Arc<Self> {
-        Arc::new(SessionTable { open: Mutex::new(HashSet::new()), max_sessions })
+        let open = OpenSessions { ids: HashSet::new(), claimed: 0 };
+        Arc::new(SessionTable { open: Mutex::new(open), max_sessions })
     }
 
     /// Claims an episode id until the returned guard drops.
     pub fn claim(self: &Arc<Self>, episode_id: &str) -> Result<SessionClaim, OpenError> {
         let mut open = self.open.lock().unwrap_or_else(|p| p.into_inner());
-        if open.contains(episode_id) {
+        if open.ids.contains(episode_id) {
             return Err(OpenError::EpisodeInUse(episode_id.to_owned()));
         }
-        if open.len() >= self.max_sessions {
-            return Err(OpenError::TableFull(open.len()));
+        if open.ids.len() >= self.max_sessions {
+            return Err(OpenError::TableFull(open.ids.len()));
         }
-        open.insert(episode_id.to_owned());
-        metrics::set_open_sessions(open.len());
-        Ok(SessionClaim { table: Arc::clone(self), episode_id: episode_id.to_owned() })
+        open.ids.insert(episode_id.to_owned());
+        let ordinal = open.claimed;
+        open.claimed += 1;
+        metrics::set_open_sessions(open.ids.len());
+        Ok(SessionClaim { table: Arc::clone(self), episode_id: episode_id.to_owned(), ordinal })
     }
 
     pub fn len(&self) -> usize {
-        self.open.lock().unwrap_or_else(|p| p.into_inner()).len()
+        self.open.lock().unwrap_or_else(|p| p.into_inner()).ids.len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -260,13 +281,21 @@ impl SessionTable {
 pub struct SessionClaim {
     table: Arc<SessionTable>,
     episode_id: String,
+    ordinal: u64,
+}
+
+impl SessionClaim {
+    /// How many sessions were claimed before this one since the server started.
+    pub fn ordinal(&self) -> u64 {
+        self.ordinal
+    }
 }
 
 impl Drop for SessionClaim {
     fn drop(&mut self) {
         let mut open = self.table.open.lock().unwrap_or_else(|p| p.into_inner());
-        open.remove(&self.episode_id);
-        metrics::set_open_sessions(open.len());
+        open.ids.remove(&self.episode_id);
+        metrics::set_open_sessions(open.ids.len());
     }
 }
 
@@ -416,7 +445,7 @@ mod tests {
     #[test]
     fn score_every_k_repeats_the_last_score_between_scored_steps() {
         let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0, 9.0, 0.5, 9.0]), usize::MAX)
-            .with_score_every(2);
+            .with_score_every(2, 0);
         assert!(s.push(&ok(0)).is_some(), "step 0 is always scored");
         s.record(0, Ok(1.0));
         assert!(s.push(&ok(1)).is_none());
@@ -431,14 +460,39 @@ mod tests {
     }
 
     #[test]
+    fn a_score_phase_shifts_the_scored_steps_but_step_0_is_always_scored() {
+        let scored = |phase: usize| {
+            let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 8]), usize::MAX)
+                .with_score_every(3, phase);
+            (0..8u32)
+                .filter(|&i| match s.push(&ok(i)) {
+                    Some(_) => {
+                        s.record(i, Ok(1.0));
+                        true
+                    }
+                    None => {
+                        s.record_unscored(i);
+                        false
+                    }
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(scored(0), vec![0, 3, 6]);
+        assert_eq!(scored(1), vec![0, 2, 5]);
+        assert_eq!(scored(2), vec![0, 1, 4, 7]);
+        assert_eq!(scored(4), scored(1), "the phase is taken modulo k");
+    }
+
+    #[test]
     fn the_table_bounds_sessions_and_frees_ids_on_drop() {
         let table = SessionTable::new(2);
         let a = table.claim("a").unwrap();
         assert!(matches!(table.claim("a"), Err(OpenError::EpisodeInUse(_))));
-        let _b = table.claim("b").unwrap();
+        let b = table.claim("b").unwrap();
         assert!(matches!(table.claim("c"), Err(OpenError::TableFull(2))));
+        assert_eq!((a.ordinal(), b.ordinal()), (0, 1));
         drop(a);
         assert_eq!(table.len(), 1);
-        table.claim("a").unwrap();
+        assert_eq!(table.claim("a").unwrap().ordinal(), 2, "refused claims take no ordinal");
     }
 }

@@ -174,10 +174,11 @@ proptest! {
         thresholds in prop::collection::vec(-5.0f32..5.0, 1..12),
         cap in prop_oneof![Just(usize::MAX), 1usize..14],
         score_every in prop_oneof![3 => Just(1usize), 1 => 2usize..4],
+        score_phase in 0usize..4,
         ops in prop::collection::vec(op(), 0..64),
     ) {
         let horizon = thresholds.len();
-        let mut session = Session::new(detector(aggregation, thresholds.clone()), cap).with_score_every(score_every);
+        let mut session = Session::new(detector(aggregation, thresholds.clone()), cap).with_score_every(score_every, score_phase);
         let max_steps = cap.min(horizon);
         prop_assert_eq!(session.max_steps(), max_steps);
 
@@ -226,7 +227,8 @@ proptest! {
                         }
                         None => {
                             prop_assert!(score_every > 1 && aggregate.is_some()
-                                && !(step.index as usize).is_multiple_of(score_every), "only a score_every gap skips scoring");
+                                && !(step.index as usize + score_phase).is_multiple_of(score_every),
+                                "only a score_every gap skips scoring");
                             let d = session.record_unscored(step.index);
                             prop_assert_eq!(d.score, aggregate);
                             d
