@@ -258,9 +258,8 @@ fn open_session(
     }
     let claim = state.sessions.claim(&open.episode_id)?;
     let max_steps = state.session_config.max_episode_steps.unwrap_or(usize::MAX);
-    let every = state.session_config.score_every;
-    let phase = (claim.ordinal() % every.max(1) as u64) as usize;
-    let session = Session::new(detector, max_steps).with_score_every(every, phase);
+    let session = Session::new(detector, max_steps)
+        .with_score_every(state.session_config.score_every, claim.ordinal());
     Ok((session, claim))
 }
 

@@ -78,12 +78,12 @@ impl Session {
     /// Scores a detector that needs the whole prefix only at step 0 and at the steps i with
     /// (i + phase) % k == 0; the steps in between repeat the last score (against their own
     /// threshold). Sessions that open together would otherwise all score on the same control
-    /// period, so the service gives consecutive sessions consecutive phases and their full
+    /// period, so the service passes each session's claim ordinal as its phase and their full
     /// passes spread evenly over the k periods. Detectors with a receptive field are cheap per
     /// step and always scored.
-    pub fn with_score_every(mut self, k: usize, phase: usize) -> Self {
+    pub fn with_score_every(mut self, k: usize, phase: u64) -> Self {
         self.score_every = k.max(1);
-        self.score_phase = phase % self.score_every;
+        self.score_phase = (phase % self.score_every as u64) as usize;
         self
     }
 
@@ -461,7 +461,7 @@ mod tests {
 
     #[test]
     fn a_score_phase_shifts_the_scored_steps_but_step_0_is_always_scored() {
-        let scored = |phase: usize| {
+        let scored = |phase: u64| {
             let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 8]), usize::MAX)
                 .with_score_every(3, phase);
             (0..8u32)

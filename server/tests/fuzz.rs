@@ -174,7 +174,7 @@ proptest! {
         thresholds in prop::collection::vec(-5.0f32..5.0, 1..12),
         cap in prop_oneof![Just(usize::MAX), 1usize..14],
         score_every in prop_oneof![3 => Just(1usize), 1 => 2usize..4],
-        score_phase in 0usize..4,
+        score_phase in 0u64..4,
         ops in prop::collection::vec(op(), 0..64),
     ) {
         let horizon = thresholds.len();
@@ -227,7 +227,7 @@ proptest! {
                         }
                         None => {
                             prop_assert!(score_every > 1 && aggregate.is_some()
-                                && !(step.index as usize + score_phase).is_multiple_of(score_every),
+                                && !(step.index as u64 + score_phase).is_multiple_of(score_every as u64),
                                 "only a score_every gap skips scoring");
                             let d = session.record_unscored(step.index);
                             prop_assert_eq!(d.score, aggregate);
