@@ -1,6 +1,7 @@
 """The serving levers of issue 7, end to end: cross-session batching, the `receptive_field()`
-window, and `--score-every`. Each must leave every served score equal to the full-prefix score of
-the same module computed in Python (to 1e-5), except where --score-every repeats a score by design.
+window, the `score_step` stream of the real sub-trajectory CNN, and `--score-every`. Each must
+leave every served score equal to the full-prefix score of the same module computed in Python (to
+1e-5), except where --score-every repeats a score by design.
 """
 
 from __future__ import annotations
@@ -16,10 +17,14 @@ import make_bundles as mb
 from conftest import start_server
 from policystop.bundle import Manifest, write_bundle
 from policystop.client import StopCheckClient
+from policystop.detectors import make_detector
+from policystop.detectors.common import Trajectory
 
 T = 50
 WINDOWED = "lever-windowed"
 LYING = "lever-lying-window"
+STREAMED = "lever-cnn-stream"
+LYING_STREAM = "lever-lying-stream"
 
 
 class WindowedDetector(torch.nn.Module):
@@ -59,19 +64,47 @@ class LyingWindow(mb.CumulativeMeanDetector):
         return 1
 
 
+class LyingStream(mb.CumulativeMeanDetector):
+    """Declares a stream whose `score_step` does not give the prefix scores: must be refused."""
+
+    @torch.jit.export
+    def stream_spec(self) -> tuple[int, int]:
+        return 2, 1
+
+    @torch.jit.export
+    def score_step(self, state: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
+                   lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.score_last(obs, act, torch.full_like(lengths, obs.shape[1])), state
+
+
+def streamed_cnn(stats: mb.Statistics) -> torch.jit.ScriptModule:
+    """The real sub-trajectory CNN (`score_step` streaming), briefly trained on fixture episodes."""
+    episodes = [Trajectory(*mb.normal_episode(stats, seed=300 + i, length=T)) for i in range(16)]
+    detector = make_detector("cnn_ensemble", epochs=1, horizon=T)
+    detector.fit(episodes[:12], episodes[12:], seed=0)
+    return torch.jit.script(detector.module)
+
+
 @pytest.fixture(scope="module")
 def lever_models(tmp_path_factory):
     models = tmp_path_factory.mktemp("lever-models")
     fixtures = mb.make_fixture_bundles(models)
     stats = fixtures.statistics
-    windowed = torch.jit.script(WindowedDetector(stats).eval())
-    write_bundle(models / WINDOWED, windowed, mb._manifest(
-        "fixture_windowed", stats, T, "running_max", 1,
-        mb._calibrate(windowed, "running_max", stats, T, 400)))
-    lying = torch.jit.script(LyingWindow(stats, seed=3).eval())
-    write_bundle(models / LYING, lying, Manifest(
-        kind="fixture_lying", obs_dim=stats.obs_dim, act_dim=stats.act_dim, max_horizon=T,
-        aggregation="instantaneous", calibration=None))
+
+    def calibrated(name: str, kind: str, module: torch.jit.ScriptModule, seed: int) -> None:
+        write_bundle(models / name, module, mb._manifest(
+            kind, stats, T, "running_max", seed, mb._calibrate(module, "running_max", stats, T,
+                                                               400 + seed)))
+
+    def refused(name: str, kind: str, module: torch.jit.ScriptModule) -> None:
+        write_bundle(models / name, module, Manifest(
+            kind=kind, obs_dim=stats.obs_dim, act_dim=stats.act_dim, max_horizon=T,
+            aggregation="instantaneous", calibration=None))
+
+    calibrated(WINDOWED, "fixture_windowed", torch.jit.script(WindowedDetector(stats).eval()), 0)
+    calibrated(STREAMED, "cnn_ensemble", streamed_cnn(stats), 1)
+    refused(LYING, "fixture_lying", torch.jit.script(LyingWindow(stats, seed=3).eval()))
+    refused(LYING_STREAM, "fixture_lying_stream", torch.jit.script(LyingStream(stats, seed=4).eval()))
     return fixtures
 
 
@@ -108,7 +141,7 @@ def run_sessions(target: str, detector: str, episodes: list, prefix: str) -> lis
     return scores
 
 
-@pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED])
+@pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED, STREAMED])
 def test_batched_concurrent_sessions_match_python(batching_server, lever_models, detector):
     episodes = [mb.normal_episode(lever_models.statistics, seed=100 + i, length=T)
                 for i in range(8)]
@@ -118,12 +151,13 @@ def test_batched_concurrent_sessions_match_python(batching_server, lever_models,
         np.testing.assert_allclose(scores, expected, rtol=1e-5, atol=1e-5)
 
 
-def test_a_receptive_field_that_changes_scores_is_refused(batching_server):
+def test_a_streaming_claim_that_changes_scores_is_refused(batching_server):
     log = batching_server.log()
     assert LYING in log and "receptive_field" in log, log[-3000:]
+    assert LYING_STREAM in log and "streaming a whole episode gave" in log, log[-3000:]
     with StopCheckClient(batching_server.target) as client:
         names = {d.name for d in client.list_detectors()}
-    assert WINDOWED in names and LYING not in names
+    assert {WINDOWED, STREAMED} <= names and not {LYING, LYING_STREAM} & names
 
 
 def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_logs):
@@ -136,6 +170,7 @@ def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_
         (inst,) = run_sessions(server.target, mb.INST, [(obs, act)], "every-inst")
         (windowed,) = run_sessions(server.target, WINDOWED, [(obs, act)], "every-win")
         (inst_phase2,) = run_sessions(server.target, mb.INST, [(obs, act)], "every-inst-2")
+        (streamed,) = run_sessions(server.target, STREAMED, [(obs, act)], "every-stream")
     finally:
         server.stop()
     expected = mb.reference_scores(lever_models.bundle(mb.INST), obs, act)
@@ -146,6 +181,8 @@ def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_
     for t in range(T):
         scored = 0 if t == 0 else t - (t + 2) % k
         assert inst_phase2[t] == pytest.approx(expected[scored], rel=1e-5, abs=1e-5), t
-    # a detector with a receptive field is cheap per step: always scored
+    # detectors with a receptive field or a stream are cheap per step: always scored
     np.testing.assert_allclose(windowed, mb.reference_scores(lever_models.bundle(WINDOWED), obs, act),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(streamed, mb.reference_scores(lever_models.bundle(STREAMED), obs, act),
                                rtol=1e-5, atol=1e-5)

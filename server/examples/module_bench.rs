@@ -1,5 +1,6 @@
-//! Per-step cost of a bundle's module called directly from Rust on one thread (no gRPC, no pool):
-//! `score_last` on the growing prefix of 200-step episodes, as StopCheck does.
+//! Per-step cost of a bundle's module called directly from Rust on one thread (no gRPC, no pool),
+//! as StopCheck calls it on 200-step episodes: `score_last` on the growing prefix (or its last
+//! `window` steps), or for a streaming module `score_step` on its window with the carried state.
 //!
 //!   cargo run --release --example module_bench -- BUNDLE_DIR [EPISODES] [profiling:0|1] [window]
 
@@ -32,12 +33,21 @@ fn main() -> anyhow::Result<()> {
     for e in 0..episodes + 1 {
         let obs: Vec<f32> = (0..h * od).map(|_| rnd()).collect();
         let act: Vec<f32> = (0..h * ad).map(|_| rnd()).collect();
+        let mut state = d.module.stream().map_or_else(Vec::new, |spec| vec![0.0; spec.state_size]);
         for t in 1..=h {
-            let s = if window > 0 { t.saturating_sub(window) } else { 0 };
             let started = Instant::now();
-            let b = Batch::single(obs[s * od..t * od].to_vec(), act[s * ad..t * ad].to_vec(), t - s);
-            let out = d.module.score_last(&b)?;
-            std::hint::black_box(out);
+            if let Some(spec) = d.module.stream() {
+                let (kept, pad) = (t.min(spec.window), spec.window.saturating_sub(t));
+                let mut o = vec![0.0; pad * od];
+                o.extend_from_slice(&obs[(t - kept) * od..t * od]);
+                let mut a = vec![0.0; pad * ad];
+                a.extend_from_slice(&act[(t - kept) * ad..t * ad]);
+                state = d.module.score_newest(&Batch::stream_step(o, a, spec.window, t, state))?.states;
+            } else {
+                let s = if window > 0 { t.saturating_sub(window) } else { 0 };
+                let b = Batch::single(obs[s * od..t * od].to_vec(), act[s * ad..t * ad].to_vec(), t - s);
+                std::hint::black_box(d.module.score_last(&b)?);
+            }
             let us = started.elapsed().as_secs_f64() * 1e6;
             if e > 0 { samples.push(us) } else { first.push(us) }
         }

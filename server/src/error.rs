@@ -36,8 +36,12 @@ pub enum InferenceError {
     Inconsistent { last: f32, forward: f32 },
     #[error("receptive_field() says {window} steps, but score_last of a {horizon}-step prefix gave {full} and of its last {window} steps {windowed}")]
     WindowMismatch { window: usize, horizon: usize, full: f32, windowed: f32 },
-    #[error("receptive_field() returned {0}: expected an int >= 1")]
-    BadReceptiveField(String),
+    #[error("{0}")]
+    BadExtension(String),
+    #[error("stream_spec() declares score_step, but streaming a whole episode gave {streamed} at step {step} where forward gave {forward}")]
+    StreamMismatch { step: usize, forward: f32, streamed: f32 },
+    #[error("module `{0}` must return a tuple of two tensors")]
+    NotATuple(&'static str),
     #[error("module call panicked")]
     Panicked,
     #[error("inference pool is shut down")]

@@ -14,7 +14,7 @@ use tracing::{debug, info, warn};
 
 use crate::bundle::{Aggregation, Detector};
 use crate::config::SessionConfig;
-use crate::error::{InferenceError, OpenError, ScoreError};
+use crate::error::{OpenError, ScoreError};
 use crate::inference::{Batch, InferencePool};
 use crate::metrics;
 use crate::pb::{self, policy_stop_server::PolicyStop, stop_check_request, stop_check_response};
@@ -269,12 +269,8 @@ async fn decide(state: &ServiceState, session: &mut Session, step: &pb::Step) ->
         Err(rejection) => session.reject(step.index, &rejection),
         Ok(()) => match session.push(step) {
             Some(batch) => {
-                let raw = state
-                    .pool
-                    .score_last(Arc::clone(session.detector()), batch)
-                    .await
-                    .and_then(|scores| scores.first().copied().ok_or(InferenceError::PoolClosed));
-                session.record(step.index, raw)
+                let scored = state.pool.score_newest(Arc::clone(session.detector()), batch).await;
+                session.record_scored(step.index, scored)
             }
             None => session.record_unscored(step.index),
         },

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::bundle::Detector;
 use crate::error::{InferenceError, OpenError};
-use crate::inference::Batch;
+use crate::inference::{Batch, Scored};
 use crate::metrics;
 use crate::pb::{Step, StepDecision, StopReason};
 
@@ -47,11 +47,15 @@ pub struct Session {
     detector: Arc<Detector>,
     max_steps: usize,
     /// Buffered steps `first..len`, row-major: the whole prefix, or for a detector with a
-    /// receptive field W only the steps its next `score_last` can still need.
+    /// receptive field or stream window W only the steps its next call can still need.
     obs: Vec<f32>,
     act: Vec<f32>,
     first: usize,
     len: usize,
+    /// A streaming detector's state after step `len - 1` (zeros before step 0); empty otherwise.
+    stream_state: Vec<f32>,
+    /// The step whose `score_step` failed: the state is gone, so no later step can be scored.
+    stream_lost: Option<u32>,
     aggregate: Option<f32>,
     stopped: Option<(StopReason, u32)>,
     score_every: usize,
@@ -61,6 +65,7 @@ pub struct Session {
 impl Session {
     pub fn new(detector: Arc<Detector>, max_steps: usize) -> Self {
         let max_steps = max_steps.min(detector.manifest.max_horizon);
+        let stream_state = detector.module.stream().map_or_else(Vec::new, |s| vec![0.0; s.state_size]);
         Session {
             detector,
             max_steps,
@@ -68,6 +73,8 @@ impl Session {
             act: Vec::new(),
             first: 0,
             len: 0,
+            stream_state,
+            stream_lost: None,
             aggregate: None,
             stopped: None,
             score_every: 1,
@@ -129,11 +136,12 @@ impl Session {
     }
 
     /// Buffers a checked step and returns what the module must score for it: the whole prefix,
-    /// or its last W steps where the module declares a receptive field W. `None`: this step is
-    /// not scored (`with_score_every`); answer it with `record_unscored`.
+    /// or its last W steps where the module declares a receptive field W, or for a streaming
+    /// module its last W steps (zero padded before step 0) and the state. `None`: this step is
+    /// not scored (`with_score_every`, or a lost stream); answer it with `record_unscored`.
     pub fn push(&mut self, step: &Step) -> Option<Batch> {
         let (od, ad) = (self.detector.manifest.obs_dim, self.detector.manifest.act_dim);
-        let window = self.detector.module.receptive_field();
+        let window = self.detector.module.window();
         if let Some(w) = window {
             // keep at most 2W rows so the buffer stays small and trimming stays rare
             let buffered = self.len - self.first;
@@ -148,6 +156,18 @@ impl Session {
         self.act.extend_from_slice(&step.action);
         self.len += 1;
         let index = self.len - 1;
+        if let Some(spec) = self.detector.module.stream() {
+            if self.stream_lost.is_some() {
+                return None;
+            }
+            let kept = self.len.min(spec.window);
+            let (pad, from) = (spec.window - kept, self.len - kept - self.first);
+            let mut obs = vec![0.0; pad * od];
+            obs.extend_from_slice(&self.obs[from * od..]);
+            let mut act = vec![0.0; pad * ad];
+            act.extend_from_slice(&self.act[from * ad..]);
+            return Some(Batch::stream_step(obs, act, spec.window, self.len, self.stream_state.clone()));
+        }
         if window.is_none() && self.skips_scoring(index) {
             return None;
         }
@@ -159,8 +179,14 @@ impl Session {
         Some(Batch::single(self.obs[from * od..].to_vec(), self.act[from * ad..].to_vec(), self.len - start))
     }
 
-    /// The answer to an accepted step that was not scored: the last score, this step's threshold.
+    /// The answer to an accepted step that was not scored: the last score, this step's threshold;
+    /// after a lost stream, a detector failure.
     pub fn record_unscored(&mut self, index: u32) -> StepDecision {
+        if let Some(at) = self.stream_lost {
+            self.latch(StopReason::DetectorFailure, index);
+            let detail = format!("the detector's stream state was lost at step {at}: no later step of this episode is scored");
+            return self.decision(index, None, true, detail);
+        }
         match self.aggregate {
             Some(score) => {
                 if score > self.threshold(index) {
@@ -177,6 +203,41 @@ impl Session {
     pub fn reject(&mut self, index: u32, rejection: &Rejection) -> StepDecision {
         self.latch(rejection.reason(), index);
         self.decision(index, None, false, rejection.detail())
+    }
+
+    /// The answer to an accepted step, given what the module returned for its `push` batch: the
+    /// raw score of the new prefix and, for a streaming module, the state after it.
+    pub fn record_scored(&mut self, index: u32, scored: Result<Scored, InferenceError>) -> StepDecision {
+        let streaming = !self.stream_state.is_empty();
+        let raw = scored.and_then(|Scored { scores, states }| {
+            let raw = scores.first().copied().ok_or(InferenceError::PoolClosed)?;
+            Ok((raw, states))
+        });
+        match raw {
+            Ok((raw, states)) => {
+                if streaming {
+                    let sound = raw.is_finite()
+                        && states.len() == self.stream_state.len()
+                        && states.iter().all(|v| v.is_finite());
+                    if !sound {
+                        // unmonitored from here on: stop now, not at the next step
+                        self.stream_lost = Some(index);
+                        self.latch(StopReason::DetectorFailure, index);
+                        let mut decision = self.record(index, Ok(raw));
+                        decision.detail = "score_step returned an unusable state".into();
+                        return decision;
+                    }
+                    self.stream_state = states;
+                }
+                self.record(index, Ok(raw))
+            }
+            Err(e) => {
+                if streaming {
+                    self.stream_lost = Some(index);
+                }
+                self.record(index, Err(e))
+            }
+        }
     }
 
     /// The answer to an accepted step, given the module's raw score of the new prefix.
@@ -303,10 +364,14 @@ impl Drop for SessionClaim {
 mod tests {
     use super::*;
     use crate::bundle::{Aggregation, Calibration, Manifest};
-    use crate::inference::ScoringModule;
+    use crate::inference::{ScoringModule, StreamSpec};
 
     /// A detector whose module is never called: sessions only read its manifest.
     fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
+        detector_with(aggregation, thresholds, None)
+    }
+
+    fn detector_with(aggregation: Aggregation, thresholds: Vec<f32>, stream: Option<StreamSpec>) -> Arc<Detector> {
         let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
         let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
             .unwrap();
@@ -331,7 +396,10 @@ mod tests {
                     n_conformal: Some(10),
                 }),
             },
-            module: ScoringModule::new(module, 2, 1),
+            module: match stream {
+                Some(spec) => ScoringModule::new(module, 2, 1).assume_stream(spec),
+                None => ScoringModule::new(module, 2, 1),
+            },
         })
     }
 
@@ -481,6 +549,57 @@ mod tests {
         assert_eq!(scored(1), vec![0, 2, 5]);
         assert_eq!(scored(2), vec![0, 1, 4, 7]);
         assert_eq!(scored(4), scored(1), "the phase is taken modulo k");
+    }
+
+    fn streaming(thresholds: Vec<f32>) -> Session {
+        let spec = StreamSpec { window: 3, state_size: 2 };
+        Session::new(detector_with(Aggregation::RunningMax, thresholds, Some(spec)), usize::MAX)
+            .with_score_every(4, 0)
+    }
+
+    fn obs_of(i: u32) -> Step {
+        step(i, vec![i as f32 + 1.0, -(i as f32) - 1.0], vec![i as f32 * 10.0 + 1.0])
+    }
+
+    #[test]
+    fn a_stream_sends_the_last_w_steps_zero_padded_and_carries_the_state() {
+        let mut s = streaming(vec![9.0; 8]);
+        let b = s.push(&obs_of(0)).expect("streams are scored at every step");
+        assert_eq!((b.steps, b.lengths.clone(), b.state.clone()), (3, vec![1], vec![0.0, 0.0]));
+        assert_eq!(b.obs, vec![0.0, 0.0, 0.0, 0.0, 1.0, -1.0]);
+        assert_eq!(b.act, vec![0.0, 0.0, 1.0]);
+        s.record_scored(0, Ok(Scored { scores: vec![0.5], states: vec![7.0, 8.0] }));
+        for i in 1..5u32 {
+            let b = s.push(&obs_of(i)).expect("--score-every does not apply to streams");
+            assert_eq!((b.steps, b.lengths[0]), (3, i as i64 + 1));
+            assert_eq!(b.state, vec![7.0 + i as f32 - 1.0, 8.0]);
+            let first = i.saturating_sub(2);
+            let expected: Vec<f32> = (first..=i).flat_map(|j| obs_of(j).observation).collect();
+            assert_eq!(b.obs[b.obs.len() - expected.len()..], expected[..]);
+            let d = s.record_scored(i, Ok(Scored { scores: vec![0.1], states: vec![7.0 + i as f32, 8.0] }));
+            assert_eq!(d.score, Some(0.5), "running max");
+        }
+        assert!(s.obs.len() <= 2 * 3 * 2, "at most 2W steps stay buffered");
+    }
+
+    #[test]
+    fn a_lost_stream_state_stops_and_scores_no_later_step() {
+        for failure in [
+            Err(InferenceError::Panicked),
+            Ok(Scored { scores: vec![0.2], states: vec![f32::NAN, 0.0] }),
+            Ok(Scored { scores: vec![0.2], states: vec![1.0] }),
+        ] {
+            let mut s = streaming(vec![9.0; 8]);
+            s.push(&obs_of(0));
+            assert!(!s.record_scored(0, Ok(Scored { scores: vec![0.5], states: vec![1.0, 1.0] })).stop);
+            s.push(&obs_of(1));
+            let d = s.record_scored(1, failure);
+            assert!(d.stop && d.stop_index == Some(1));
+            assert_eq!(d.reason, StopReason::DetectorFailure as i32);
+            assert!(s.push(&obs_of(2)).is_none(), "nothing left to score from");
+            let d = s.record_unscored(2);
+            assert!(d.stop && d.accepted && d.score.is_none() && d.detail.contains("lost at step 1"), "{d:?}");
+        }
     }
 
     #[test]

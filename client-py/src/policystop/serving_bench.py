@@ -94,25 +94,37 @@ def load(bundle: Path, threads: int):
 # --------------------------------------------------------------------------------------------
 
 def inprocess(bundle: Path, episodes: int, steps: int, threads: int, max_seconds: float,
-              seed: int = 1) -> dict:
+              seed: int = 1, stream: bool = False) -> dict:
     """Per-step cost of `score_last` on the growing prefix, called from Python (numpy → tensor
-    included, as a controller would), with the server's aggregation and threshold test."""
+    included, as a controller would), with the server's aggregation and threshold test. With
+    `stream`, of `score_step` on the last W steps with the carried state instead (modules with
+    `stream_spec()` only): what the server calls for them."""
     import torch
 
     module, manifest = load(bundle, threads)
     rng = np.random.default_rng(seed)
     thresholds = manifest.calibration.thresholds if manifest.calibration else [float("inf")] * steps
     samples: list[float] = []
+    window, state_size = module.stream_spec() if stream else (0, 0)
+
+    def newest(obs: np.ndarray, act: np.ndarray, t: int, state):
+        if not stream:
+            return module.score_last(torch.from_numpy(obs[None, :t + 1]),
+                                     torch.from_numpy(act[None, :t + 1]),
+                                     torch.tensor([t + 1], dtype=torch.int64)), state
+        rows = np.arange(t + 1 - window, t + 1).clip(0)  # rows before step 0: any values
+        return module.score_step(state, torch.from_numpy(obs[None, rows]),
+                                 torch.from_numpy(act[None, rows]),
+                                 torch.tensor([t + 1], dtype=torch.int64))
 
     def run_episode(record: bool) -> None:
         obs, act = random_episode(rng, steps, manifest.obs_dim, manifest.act_dim)
-        aggregate = None
+        aggregate, state = None, torch.zeros(1, state_size)
         for t in range(steps):
             started = time.perf_counter()
             with torch.no_grad():
-                raw = float(module.score_last(torch.from_numpy(obs[None, :t + 1]),
-                                              torch.from_numpy(act[None, :t + 1]),
-                                              torch.tensor([t + 1], dtype=torch.int64))[0])
+                scores, state = newest(obs, act, t, state)
+                raw = float(scores[0])
             aggregate = raw if aggregate is None or manifest.aggregation == "instantaneous" \
                 else max(aggregate, raw)
             _stop = aggregate > thresholds[t]
@@ -125,9 +137,16 @@ def inprocess(bundle: Path, episodes: int, steps: int, threads: int, max_seconds
     while done < episodes and time.monotonic() < deadline:
         run_episode(record=True)
         done += 1
-    return {"mode": "inprocess", "bundle": bundle.name, "threads": threads, "episodes": done,
+    return {"mode": "inprocess_stream" if stream else "inprocess", "bundle": bundle.name,
+            "threads": threads, "episodes": done,
             "steps": len(samples), "latency_us": quantiles_us(samples),
             "steps_per_s": len(samples) / sum(samples)}
+
+
+def streams(bundle: Path) -> bool:
+    """Whether the bundle's module declares `stream_spec()` (the server then calls `score_step`)."""
+    module, _ = load(bundle, 1)
+    return hasattr(module, "stream_spec")
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,6 +381,9 @@ class Bench:
         # (a) and (c): in-process Python
         for d in detectors:
             self.record(inprocess(Path(a.models) / d, a.inprocess_episodes, a.steps, 1, a.max_seconds))
+            if streams(Path(a.models) / d):
+                self.record(inprocess(Path(a.models) / d, a.inprocess_episodes, a.steps, 1,
+                                      a.max_seconds, stream=True))
             self.record(prefix_loop(Path(a.models) / d, a.test_episodes, a.steps, 1,
                                     a.prefix_loop_seconds))
         # the Rust server, every configuration the report needs
@@ -465,10 +487,12 @@ def write_benchmarks_md(path: Path, results: list[dict], meta: dict, args) -> No
     # target 1: single session
     lines += ["### One session, as fast as possible (target: served p50 ≤ 1.2 × in-process)", "",
               "| detector | in-process Python score_last p50 | Rust served p50 / p99 | ratio p50 | "
-              "server-side p50 | Python grpcio served p50 / p99 | met |",
-              "|---|---|---|---|---|---|---|"]
+              "server-side p50 | Python grpcio served p50 / p99 | met | in-process Python "
+              "score_step p50 (streaming modules) |",
+              "|---|---|---|---|---|---|---|---|"]
     for d in detectors:
         ip = _find(results, mode="inprocess", bundle=d)
+        stream = _find(results, mode="inprocess_stream", bundle=d)
         rs = _find(results, mode="stop_check", detector=d, sessions=1, label="rust:default")
         py = _find(results, mode="stop_check", detector=d, sessions=1, label="python-grpcio")
         ratio = (rs["latency_us"]["p50"] / ip["latency_us"]["p50"]) if rs and ip and rs.get("latency_us") else None
@@ -479,7 +503,8 @@ def write_benchmarks_md(path: Path, results: list[dict], meta: dict, args) -> No
             f"{_fmt(rs and rs['server_latency_us'] and rs['server_latency_us']['p50'])} | "
             f"{_fmt(py and py.get('latency_us') and py['latency_us']['p50'])} / "
             f"{_fmt(py and py.get('latency_us') and py['latency_us']['p99'])} | "
-            f"{'yes' if ratio is not None and ratio <= 1.2 else 'no'} |")
+            f"{'yes' if ratio is not None and ratio <= 1.2 else 'no'} | "
+            f"{_fmt(stream['latency_us']['p50']) if stream else '—'} |")
     variants = sorted({r["label"] for r in results if r.get("label", "").startswith("rust:")
                        and r["label"] != "rust:default"})
     if variants:

@@ -180,3 +180,41 @@ def test_declared_receptive_field_holds(bundles, kind):
             last = module.score_last(obs[:, length - kept:length], act[:, length - kept:length],
                                      torch.tensor([kept]))
         torch.testing.assert_close(last, whole, rtol=1e-5, atol=1e-6)
+
+
+def stream(module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Scores every prefix of obs/act [B, T, *] with `score_step`, as the server streams: the last
+    W steps of each prefix (zero rows before step 0) and the state of the previous step."""
+    window, state_size = module.stream_spec()
+    batch, steps = obs.shape[0], obs.shape[1]
+    obs = torch.nn.functional.pad(obs, (0, 0, window - 1, 0))
+    act = torch.nn.functional.pad(act, (0, 0, window - 1, 0))
+    state, scores = torch.zeros(batch, state_size), []
+    for k in range(1, steps + 1):
+        raw, state = module.score_step(state, obs[:, k - 1:k - 1 + window],
+                                       act[:, k - 1:k - 1 + window], torch.full((batch,), k))
+        assert state.shape == (batch, state_size)
+        scores.append(raw)
+    return torch.stack(scores, dim=1)
+
+
+@pytest.mark.parametrize("exported", [False, True])
+def test_cnn_streamed_steps_equal_the_prefix_scores(bundles, trained, exported):
+    """score_step carried over a whole episode gives every prefix's score_last, in any batch."""
+    module = bundles["cnn_ensemble"][0] if exported else trained["cnn_ensemble"].module
+    obs, act, _ = random_batch(3, MAX_HORIZON, seed=17)
+    with torch.no_grad():
+        streamed = stream(module, obs, act)
+        expected = module(obs, act, torch.full((3,), MAX_HORIZON))
+        torch.testing.assert_close(streamed, expected, rtol=1e-5, atol=1e-6)
+        for k in (1, 2, 4, 6, 100, MAX_HORIZON):
+            last = module.score_last(obs[:, :k], act[:, :k], torch.full((3,), k))
+            torch.testing.assert_close(streamed[:, k - 1], last, rtol=1e-5, atol=1e-6)
+        # the padding rows before step 0 may hold anything
+        window, _ = module.stream_spec()
+        garbage = torch.full((3, window - 1, OBS_DIM), float("nan"))
+        raw, _ = module.score_step(torch.zeros(3, module.stream_spec()[1]),
+                                   torch.cat([garbage, obs[:, :1]], dim=1),
+                                   torch.cat([garbage[..., :ACT_DIM], act[:, :1]], dim=1),
+                                   torch.ones(3, dtype=torch.long))
+        torch.testing.assert_close(raw, streamed[:, 0], rtol=1e-5, atol=1e-6)

@@ -20,11 +20,17 @@ give every conv feature a reach of ±2 steps and the head is linear, so for a pr
 the features at p <= k-3 are those of the whole episode, those at p >= k+2 those of an all-masked
 input, and only the four in between need the prefix's own window. All prefixes of an episode then
 cost one convolution pass plus four positions each, instead of 200 positions each.
+
+The same decomposition streams (`score_step`, docs/bundle-format.md): the whole-episode terms at
+p <= k-3 are a running sum, so a StopCheck step carries that sum [M, O] as its state and computes
+five positions from the prefix's last five steps: a constant cost per step, where `score_last`
+(the definition) is a masked 200-step pass.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Tuple
 
 import torch
 from torch import nn
@@ -33,7 +39,7 @@ from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
                                          episode_signals, gaussian_nll, keep_prefix,
                                          masked_signals, pad_episodes, scaled_epochs,
-                                         seed_everything, soft_bound)
+                                         seed_everything, signal_channels, soft_bound)
 from policystop.detectors.mlp_ensemble import EnsembleLinear
 
 
@@ -124,34 +130,49 @@ class CNNPrefixScorer(nn.Module):
         weight = self.model.head.weight.reshape(self.members, self.features, self.horizon, -1)
         return weight.permute(2, 0, 1, 3).contiguous()
 
+    def head_weight_at(self, positions: torch.Tensor) -> torch.Tensor:
+        """The head's weight at positions [N] as [N, M, F, O], without copying the rest."""
+        rows = positions[:, None] + self.horizon * torch.arange(self.features, device=positions.device)
+        weight = self.model.head.weight.index_select(1, rows.reshape(-1))
+        return weight.reshape(self.members, positions.shape[0], self.features, -1).transpose(0, 1)
+
     def head_terms(self, h: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """Conv features [N, M, F, L] (positions 0..L-1) -> each position's head term [N, L, M, O].
         A broadcast product, not einsum: that would be a thousand tiny matmuls on the CPU."""
         return (h.permute(0, 3, 1, 2)[..., None] * weight[None, :h.shape[3]]).sum(dim=3)
 
     def window_features(self, last: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """Conv features at positions k-2..k+1 of prefixes of lengths k [P], from their last four
-        steps `last` [P, C, 4] (zeros before step 0) -> [P, M, F, 4]. The convs run unpadded on
-        [last, 0, 0, 0, 0]; conv2's input is zeroed outside 0..H-1 as its padding would be."""
+        """Conv features at positions k-L+2..k+1 of prefixes of lengths k [P], from their last L
+        steps `last` [P, L, C] (zero rows before step 0) -> [P, L, M, F]. The convolutions run
+        unpadded on [last, 0, 0, 0, 0], conv2's input zeroed outside 0..H-1 as its padding would
+        be, and as matmuls over position rows: on a few positions the CPU's convolution kernels
+        cost several times more in set-up than in arithmetic."""
         m = self.model
-        x = nn.functional.pad(last, (0, 4)).repeat(1, self.members, 1)
-        h = m.normalize(nn.functional.conv1d(x, m.conv1.weight, m.conv1.bias, groups=self.members))
-        position = k[:, None] - 3 + torch.arange(6, device=k.device)[None, :]
+        bias1, bias2 = m.conv1.bias, m.conv2.bias
+        assert bias1 is not None and bias2 is not None  # both convolutions have one
+        prefixes, steps = last.shape[0], last.shape[1]
+        cols = nn.functional.pad(last, (0, 0, 0, 4)).unfold(1, 3, 1)  # [P, L+2, C, 3]
+        conv1 = m.conv1.weight.reshape(m.conv1.out_channels, -1)  # [M*C, C*3]
+        h = torch.addmm(bias1, cols.reshape(prefixes * (steps + 2), -1), conv1.t())
+        h = nn.functional.layer_norm(h.reshape(prefixes, steps + 2, self.members, -1), [m.channels])
+        h = nn.functional.gelu(h * m.norm_weight[..., 0] + m.norm_bias[..., 0])
+        position = k[:, None] - steps + 1 + torch.arange(steps + 2, device=k.device)[None, :]
         inside = (position >= 0) & (position < self.horizon)
-        h = h * inside[:, None, :].to(h.dtype)
-        h = nn.functional.gelu(nn.functional.conv1d(h, m.conv2.weight, m.conv2.bias,
-                                                    groups=self.members))
-        return h.reshape(last.shape[0], self.members, self.features, 4)
+        h = h * inside[:, :, None, None].to(h.dtype)
+        cols = h.unfold(1, 3, 1).reshape(prefixes * steps, self.members, -1).transpose(0, 1)
+        conv2 = m.conv2.weight.reshape(self.members, self.features, -1).transpose(1, 2)
+        h = torch.baddbmm(bias2.reshape(self.members, 1, -1), cols, conv2)  # [M, P*L, F]
+        return nn.functional.gelu(h).transpose(0, 1).reshape(prefixes, steps, self.members, -1)
 
     def window_terms(self, h: torch.Tensor, k: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """Window features [B, T, M, F, 4] of the prefixes of lengths k = 1..T -> summed head terms
+        """Window features [B, T, 4, M, F] of the prefixes of lengths k = 1..T -> summed head terms
         [B, T, M, O] of the in-range window positions."""
         total = torch.zeros(h.shape[0], h.shape[1], self.members, weight.shape[3], dtype=h.dtype)
         for j in range(4):
             position = k - 2 + j
             inside = ((position >= 0) & (position < self.horizon)).to(h.dtype)
             w = weight.index_select(0, position.clamp(0, self.horizon - 1)) * inside[:, None, None, None]
-            total = total + (h[..., j, None] * w[None]).sum(dim=3)
+            total = total + (h[:, :, j, :, :, None] * w[None]).sum(dim=3)
         return total
 
     def disagreement(self, out: torch.Tensor) -> torch.Tensor:
@@ -171,9 +192,9 @@ class CNNPrefixScorer(nn.Module):
         before = whole.index_select(1, (k - 2).clamp(0, steps))
         after = self.masked_tail.index_select(0, (k + 2).clamp(0, self.horizon))[None]
         last = nn.functional.pad(x, (4, 0)).unfold(2, 4, 1)[:, :, 1:steps + 1]  # [B, C, T, 4]
-        window = self.window_features(last.transpose(1, 2).reshape(-1, x.shape[1], 4),
+        window = self.window_features(last.permute(0, 2, 3, 1).reshape(-1, 4, x.shape[1]),
                                       k.repeat(obs.shape[0]))
-        window = window.reshape(obs.shape[0], steps, self.members, self.features, 4)
+        window = window.reshape(obs.shape[0], steps, 4, self.members, self.features)
         out = self.model.head.bias[:, 0] + before + after + self.window_terms(window, k, weight)
         return self.disagreement(out) - self.baseline[:steps]
 
@@ -184,6 +205,36 @@ class CNNPrefixScorer(nn.Module):
         obs_n, act_n = self.scaler(obs, act)
         x = masked_signals(obs_n, act_n, lengths, self.horizon, even_channels=False)
         return self.model(x) - self.baseline.index_select(0, (lengths - 1).clamp(0, self.horizon - 1))
+
+    @torch.jit.export
+    def stream_spec(self) -> Tuple[int, int]:
+        """(steps `score_step` reads, state size): the last five steps, the running sum [M, O]."""
+        return 5, self.members * self.model.head.weight.shape[2]
+
+    @torch.jit.export
+    def score_step(self, state: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
+                   lengths: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The score of prefixes of lengths k [B] from their last five steps obs/act [B, 5, *]
+        (oldest first; rows before step 0 are padding) and the state after prefix k-1 [B, M*O]
+        (zeros before step 0): the sum of the whole-episode head terms at p <= k-4. Returns
+        (raw score [B], the state after prefix k). Equals `score_last` of the prefix."""
+        batch, steps = obs.shape[0], obs.shape[1]
+        obs_n, act_n = self.scaler(obs, act)
+        # row r holds step k-5+r
+        row_step = lengths[:, None] - steps + torch.arange(steps, device=obs.device)[None, :]
+        x = signal_channels(obs_n, act_n, row_step >= 0, even_channels=False)  # [B, 5, C]
+        h = self.window_features(x, lengths)  # positions k-3..k+1
+        position = lengths[:, None] - 3 + torch.arange(5, device=obs.device)[None, :]
+        inside = ((position >= 0) & (position < self.horizon)).to(h.dtype)
+        weight = self.head_weight_at(position.clamp(0, self.horizon - 1).reshape(-1))
+        terms = (h.reshape(batch * 5, self.members, self.features, 1) * weight).sum(dim=2)
+        terms = terms.reshape(batch, 5, self.members, -1) * inside[:, :, None, None]
+        before = state.reshape(batch, self.members, -1) + terms[:, 0]  # now p <= k-3
+        after = self.masked_tail.index_select(0, (lengths + 2).clamp(0, self.horizon))
+        out = self.model.head.bias[:, 0] + before + after + terms[:, 1:].sum(dim=1)
+        raw = self.disagreement(out) - self.baseline.index_select(
+            0, (lengths - 1).clamp(0, self.horizon - 1))
+        return raw, before.reshape(batch, -1)
 
     def fit_baseline(self, episodes: list[Trajectory], min_episodes: int = 5) -> None:
         """The mean raw disagreement at each step over `episodes` (demonstrations, never test

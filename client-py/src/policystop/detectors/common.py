@@ -115,15 +115,23 @@ def masked_signals(obs_n: torch.Tensor, act_n: torch.Tensor, lengths: torch.Tens
     split). Positions t >= lengths[b] and t >= T are zero in every channel, including the mask.
     """
     steps = obs_n.shape[1]
-    observed = torch.arange(steps, device=obs_n.device)[None, :, None] < lengths[:, None, None]
+    observed = torch.arange(steps, device=obs_n.device)[None, :] < lengths[:, None]
+    x = signal_channels(obs_n, act_n, observed, even_channels).transpose(1, 2)
+    return nn.functional.pad(x, (0, horizon - steps))
+
+
+def signal_channels(obs_n: torch.Tensor, act_n: torch.Tensor, observed: torch.Tensor,
+                    even_channels: bool) -> torch.Tensor:
+    """Scaled obs [B,T,Do], act [B,T,Da] and which of their rows are real steps [B,T] ->
+    signals [B, T, C], every channel (the mask included) zero at the other rows."""
+    observed = observed[:, :, None]
     zero = torch.zeros((), dtype=obs_n.dtype, device=obs_n.device)
     # `where`, not a product: padding may hold anything, even nan, and must leave no trace
     parts = [torch.where(observed, obs_n, zero), torch.where(observed, act_n, zero),
              observed.to(obs_n.dtype)]
     if even_channels and (obs_n.shape[2] + act_n.shape[2] + 1) % 2 == 1:
         parts.append(torch.zeros_like(parts[2]))
-    x = torch.cat(parts, dim=2).transpose(1, 2)
-    return nn.functional.pad(x, (0, horizon - steps))
+    return torch.cat(parts, dim=2)
 
 
 def episode_signals(episodes: Sequence[Trajectory], scaler: FeatureScaler, horizon: int,
