@@ -16,7 +16,7 @@ import torch.nn.functional as F
 import make_bundles as mb
 from conftest import start_server
 from policystop.bundle import Manifest, write_bundle
-from policystop.client import StopCheckClient
+from policystop.client import StopCheckClient, StopReason
 from policystop.detectors import make_detector
 from policystop.detectors.common import Trajectory
 
@@ -25,6 +25,7 @@ WINDOWED = "lever-windowed"
 LYING = "lever-lying-window"
 STREAMED = "lever-cnn-stream"
 LYING_STREAM = "lever-lying-stream"
+FRAGILE_STREAM = "lever-fragile-stream"
 
 
 class WindowedDetector(torch.nn.Module):
@@ -77,6 +78,23 @@ class LyingStream(mb.CumulativeMeanDetector):
         return self.score_last(obs, act, torch.full_like(lengths, obs.shape[1])), state
 
 
+class FragileStream(mb.CumulativeMeanDetector):
+    """Streams its cumulative mean with the running sum as state. An observation near 1000 adds
+    exp(obs - 900) (zero in float32 for any ordinary input), which overflows the sum to inf:
+    finite input, lost state."""
+
+    @torch.jit.export
+    def stream_spec(self) -> tuple[int, int]:
+        return 1, 1
+
+    @torch.jit.export
+    def score_step(self, state: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
+                   lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        step = self.forward(obs, act, lengths)[:, 0]  # the mean of one step: its feature
+        total = state[:, 0] + step + torch.exp(obs[:, 0, 0] - 900.0)
+        return total / lengths, total[:, None]
+
+
 def streamed_cnn(stats: mb.Statistics) -> torch.jit.ScriptModule:
     """The real sub-trajectory CNN (`score_step` streaming), briefly trained on fixture episodes."""
     episodes = [Trajectory(*mb.normal_episode(stats, seed=300 + i, length=T)) for i in range(16)]
@@ -103,6 +121,8 @@ def lever_models(tmp_path_factory):
 
     calibrated(WINDOWED, "fixture_windowed", torch.jit.script(WindowedDetector(stats).eval()), 0)
     calibrated(STREAMED, "cnn_ensemble", streamed_cnn(stats), 1)
+    calibrated(FRAGILE_STREAM, "fixture_fragile_stream",
+               torch.jit.script(FragileStream(stats, seed=5).eval()), 2)
     refused(LYING, "fixture_lying", torch.jit.script(LyingWindow(stats, seed=3).eval()))
     refused(LYING_STREAM, "fixture_lying_stream", torch.jit.script(LyingStream(stats, seed=4).eval()))
     return fixtures
@@ -158,6 +178,26 @@ def test_a_streaming_claim_that_changes_scores_is_refused(batching_server):
     with StopCheckClient(batching_server.target) as client:
         names = {d.name for d in client.list_detectors()}
     assert {WINDOWED, STREAMED} <= names and not {LYING, LYING_STREAM} & names
+
+
+def test_a_lost_stream_state_stops_the_episode_and_scores_nothing_after(batching_server,
+                                                                      lever_models):
+    obs, act = mb.normal_episode(lever_models.statistics, seed=9, length=T)
+    expected = mb.reference_scores(lever_models.bundle(FRAGILE_STREAM), obs, act)
+    blown = obs[3].copy()
+    blown[0] = 1000.0
+    with StopCheckClient(batching_server.target) as client, \
+            client.open_session(FRAGILE_STREAM, "fragile-stream") as session:
+        scores = [session.step(obs[t], act[t]).score for t in range(3)]
+        np.testing.assert_allclose(scores, expected[:3], rtol=1e-5, atol=1e-5)
+        failed = session.step(blown, act[3])
+        assert failed.accepted and failed.stop and failed.stop_index == 3, failed
+        assert failed.reason == StopReason.DETECTOR_FAILURE
+        for t in (4, 5):
+            later = session.step(obs[t], act[t])
+            assert later.accepted and later.stop and later.score is None, later
+            assert later.reason == StopReason.DETECTOR_FAILURE and later.stop_index == 3
+            assert "lost at step 3" in later.detail, later
 
 
 def test_score_every_k_repeats_scores_between_scored_steps(lever_models, server_logs):
