@@ -218,3 +218,16 @@ def test_cnn_streamed_steps_equal_the_prefix_scores(bundles, trained, exported):
                                    torch.cat([garbage[..., :ACT_DIM], act[:, :1]], dim=1),
                                    torch.ones(3, dtype=torch.long))
         torch.testing.assert_close(raw, streamed[:, 0], rtol=1e-5, atol=1e-6)
+
+
+def test_flow_subnet_matmuls_equal_its_convolutions():
+    """StopCheck-sized batches run the coupling subnets as matmuls: the same function."""
+    from policystop.detectors.mvt_flow import CouplingSubnet
+
+    torch.manual_seed(0)
+    subnet = CouplingSubnet(17, 68, 34, kernel_size=13, dilation=2).eval()
+    for batch, steps in [(1, 200), (3, 200), (1, 7), (2, 1)]:
+        x = torch.randn(batch, 17, steps)
+        with torch.no_grad():
+            torch.testing.assert_close(subnet.as_matmuls(x), subnet.net(x), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(subnet(x), subnet.net(x), rtol=1e-5, atol=1e-5)

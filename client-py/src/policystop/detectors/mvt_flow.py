@@ -22,6 +22,7 @@ from policystop.detectors.common import (BestOnValidation, FeatureScaler, Masked
                                          seed_everything)
 
 ATAN_TO_UNIT = 0.636  # ~2/pi: 0.636 * atan(.) lies in (-1, 1)
+MATMUL_MAX_SEQUENCES = 16  # see CouplingSubnet.forward
 
 
 @dataclasses.dataclass
@@ -49,9 +50,31 @@ class CouplingSubnet(nn.Module):
                       padding_mode="replicate"),
             nn.ReLU(),
             nn.Conv1d(hidden, out_channels, 1))
+        self.kernel_size, self.dilation = kernel_size, dilation
+        self.matmul_max_sequences = MATMUL_MAX_SEQUENCES
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # StopCheck scores one sequence, or a cross-session batch of at most 16. For one, the
+        # CPU convolution falls back to a reference kernel for the dilated conv (oneDNN only
+        # from two sequences up), which was most of a scoring pass; up to 16 the matmuls are
+        # still faster than oneDNN, and from there (training, ScoreEpisodes' chunks) slower.
+        if x.shape[0] <= self.matmul_max_sequences and not self.training:
+            return self.as_matmuls(x)
         return self.net(x)
+
+    def as_matmuls(self, x: torch.Tensor) -> torch.Tensor:
+        """The same subnet as two matmuls over the positions (im2col)."""
+        dilated, pointwise = self.net[0], self.net[2]
+        bias1, bias2 = dilated.bias, pointwise.bias
+        assert bias1 is not None and bias2 is not None
+        batch, steps = x.shape[0], x.shape[2]
+        reach = self.dilation * (self.kernel_size - 1) // 2
+        padded = nn.functional.pad(x, (reach, reach), mode="replicate")
+        taps = padded.unfold(2, 2 * reach + 1, 1)[..., ::self.dilation]  # [B, Cin, T, k]
+        cols = taps.permute(0, 2, 1, 3).reshape(batch * steps, -1)
+        h = torch.relu(torch.addmm(bias1, cols, dilated.weight.flatten(1).t()))
+        out = torch.addmm(bias2, h, pointwise.weight.flatten(1).t())
+        return out.reshape(batch, steps, -1).transpose(1, 2)
 
 
 class GlowCoupling(nn.Module):
