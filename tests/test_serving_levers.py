@@ -26,6 +26,7 @@ LYING = "lever-lying-window"
 STREAMED = "lever-cnn-stream"
 LYING_STREAM = "lever-lying-stream"
 FRAGILE_STREAM = "lever-fragile-stream"
+HUGE_STREAM = "lever-huge-stream"
 
 
 class WindowedDetector(torch.nn.Module):
@@ -78,6 +79,14 @@ class LyingStream(mb.CumulativeMeanDetector):
         return self.score_last(obs, act, torch.full_like(lengths, obs.shape[1])), state
 
 
+class HugeStream(LyingStream):
+    """Declares a state of 2^30 floats per session (4 GiB): refused before any is allocated."""
+
+    @torch.jit.export
+    def stream_spec(self) -> tuple[int, int]:
+        return 1, 1 << 30
+
+
 class FragileStream(mb.CumulativeMeanDetector):
     """Streams its cumulative mean with the running sum as state. An observation near 1000 adds
     exp(obs - 900) (zero in float32 for any ordinary input), which overflows the sum to inf:
@@ -125,6 +134,7 @@ def lever_models(tmp_path_factory):
                torch.jit.script(FragileStream(stats, seed=5).eval()), 2)
     refused(LYING, "fixture_lying", torch.jit.script(LyingWindow(stats, seed=3).eval()))
     refused(LYING_STREAM, "fixture_lying_stream", torch.jit.script(LyingStream(stats, seed=4).eval()))
+    refused(HUGE_STREAM, "fixture_huge_stream", torch.jit.script(HugeStream(stats, seed=6).eval()))
     return fixtures
 
 
@@ -175,9 +185,10 @@ def test_a_streaming_claim_that_changes_scores_is_refused(batching_server):
     log = batching_server.log()
     assert LYING in log and "receptive_field" in log, log[-3000:]
     assert LYING_STREAM in log and "streaming a whole episode gave" in log, log[-3000:]
+    assert HUGE_STREAM in log and "1 <= state size <= 16384" in log, log[-3000:]
     with StopCheckClient(batching_server.target) as client:
         names = {d.name for d in client.list_detectors()}
-    assert {WINDOWED, STREAMED} <= names and not {LYING, LYING_STREAM} & names
+    assert {WINDOWED, STREAMED} <= names and not {LYING, LYING_STREAM, HUGE_STREAM} & names
 
 
 def test_a_lost_stream_state_stops_the_episode_and_scores_nothing_after(batching_server,

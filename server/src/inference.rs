@@ -65,6 +65,10 @@ impl Batch {
     }
 }
 
+/// Most floats of stream state a module may declare: every open session holds one (64 KiB, the
+/// per-session memory budget), so a corrupt bundle cannot make sessions huge.
+pub const MAX_STREAM_STATE: usize = 16 * 1024;
+
 /// What a streaming module declares with `stream_spec()` (docs/bundle-format.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StreamSpec {
@@ -114,7 +118,7 @@ impl ScoringModule {
             Ok(value) => {
                 let spec = match &value {
                     Tuple(spec) => match spec[..] {
-                        [Int(w), Int(s)] if w >= 1 && s >= 1 => {
+                        [Int(w), Int(s)] if w >= 1 && s >= 1 && s as usize <= MAX_STREAM_STATE => {
                             Some(StreamSpec { window: w as usize, state_size: s as usize })
                         }
                         _ => None,
@@ -123,7 +127,7 @@ impl ScoringModule {
                 };
                 if spec.is_none() {
                     bad_extension =
-                        Some(format!("stream_spec() returned {value:?}: expected (window >= 1, state size >= 1)"));
+                        Some(format!("stream_spec() returned {value:?}: expected (window >= 1, 1 <= state size <= {MAX_STREAM_STATE})"));
                 }
                 spec
             }
@@ -263,6 +267,12 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
         }
     }
     if let Some(spec) = module.stream {
+        if spec.window > max_horizon {
+            return Err(InferenceError::BadExtension(format!(
+                "stream_spec() declares a window of {} steps, longer than the horizon of {max_horizon}",
+                spec.window
+            )));
+        }
         let expected = module.score_all(&Batch::single(obs.clone(), act.clone(), max_horizon))?;
         let mut state = vec![0.0; spec.state_size];
         for k in 1..=max_horizon {
