@@ -37,12 +37,8 @@ fn main() -> anyhow::Result<()> {
         for t in 1..=h {
             let started = Instant::now();
             if let Some(spec) = d.module.stream() {
-                let (kept, pad) = (t.min(spec.window), spec.window.saturating_sub(t));
-                let mut o = vec![0.0; pad * od];
-                o.extend_from_slice(&obs[(t - kept) * od..t * od]);
-                let mut a = vec![0.0; pad * ad];
-                a.extend_from_slice(&act[(t - kept) * ad..t * ad]);
-                state = d.module.score_newest(&Batch::stream_step(o, a, spec.window, t, state))?.states;
+                let step = Batch::stream_step(&obs[..t * od], &act[..t * ad], (od, ad), spec.window, t, state);
+                state = d.module.score_newest(&step)?.states;
             } else {
                 let s = if window > 0 { t.saturating_sub(window) } else { 0 };
                 let b = Batch::single(obs[s * od..t * od].to_vec(), act[s * ad..t * ad].to_vec(), t - s);

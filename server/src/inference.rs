@@ -32,10 +32,17 @@ impl Batch {
         Batch { obs, act, lengths: vec![steps as i64], steps, state: Vec::new() }
     }
 
-    /// One `score_step` row: the last `window` steps of a prefix of `prefix` steps, with the state
-    /// after the step before.
-    pub fn stream_step(obs: Vec<f32>, act: Vec<f32>, window: usize, prefix: usize, state: Vec<f32>) -> Self {
-        Batch { obs, act, lengths: vec![prefix as i64], steps: window, state }
+    /// One `score_step` row for a prefix of `prefix` steps: its last `window` steps, zero padded
+    /// before step 0, taken from `obs`/`act`, which end with the prefix's newest step and hold at
+    /// least min(prefix, window) steps; with the state after the step before.
+    pub fn stream_step(obs: &[f32], act: &[f32], dims: (usize, usize), window: usize, prefix: usize, state: Vec<f32>) -> Self {
+        let kept = prefix.min(window);
+        let padded = |values: &[f32], dim: usize| {
+            let mut row = vec![0.0; (window - kept) * dim];
+            row.extend_from_slice(&values[values.len() - kept * dim..]);
+            row
+        };
+        Batch { obs: padded(obs, dims.0), act: padded(act, dims.1), lengths: vec![prefix as i64], steps: window, state }
     }
 
     pub fn size(&self) -> usize {
@@ -276,13 +283,8 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
         let expected = module.score_all(&Batch::single(obs.clone(), act.clone(), max_horizon))?;
         let mut state = vec![0.0; spec.state_size];
         for k in 1..=max_horizon {
-            let pad = spec.window.saturating_sub(k);
-            let first = k + pad - spec.window;
-            let mut window_obs = vec![0.0; pad * od];
-            window_obs.extend_from_slice(&obs[first * od..k * od]);
-            let mut window_act = vec![0.0; pad * ad];
-            window_act.extend_from_slice(&act[first * ad..k * ad]);
-            let scored = module.score_newest(&Batch::stream_step(window_obs, window_act, spec.window, k, state))?;
+            let step = Batch::stream_step(&obs[..k * od], &act[..k * ad], (od, ad), spec.window, k, state);
+            let scored = module.score_newest(&step)?;
             if !agrees(expected[k - 1], scored.scores[0]) {
                 return Err(InferenceError::StreamMismatch { step: k - 1, forward: expected[k - 1], streamed: scored.scores[0] });
             }
@@ -536,11 +538,12 @@ mod tests {
 
     #[test]
     fn stacking_stream_steps_concatenates_their_states_in_row_order() {
-        let a = Batch::stream_step(vec![1.0, 2.0], vec![3.0, 4.0], 2, 7, vec![0.5, 0.6]);
-        let b = Batch::stream_step(vec![5.0, 6.0], vec![7.0, 8.0], 2, 1, vec![0.7, 0.8]);
+        let a = Batch::stream_step(&[9.0, 1.0, 2.0], &[9.0, 3.0, 4.0], (1, 1), 2, 7, vec![0.5, 0.6]);
+        let b = Batch::stream_step(&[6.0], &[8.0], (1, 1), 2, 1, vec![0.7, 0.8]);
         let s = Batch::stack(&[&a, &b], 1, 1);
         assert_eq!((s.steps, s.lengths.clone()), (2, vec![7, 1]));
-        assert_eq!(s.obs, vec![1.0, 2.0, 5.0, 6.0]);
+        assert_eq!(s.obs, vec![1.0, 2.0, 0.0, 6.0], "the last W steps, zero padded before step 0");
+        assert_eq!(s.act, vec![3.0, 4.0, 0.0, 8.0]);
         assert_eq!(s.state, vec![0.5, 0.6, 0.7, 0.8]);
     }
 }

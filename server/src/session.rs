@@ -160,13 +160,8 @@ impl Session {
             if self.stream_lost.is_some() {
                 return None;
             }
-            let kept = self.len.min(spec.window);
-            let (pad, from) = (spec.window - kept, self.len - kept - self.first);
-            let mut obs = vec![0.0; pad * od];
-            obs.extend_from_slice(&self.obs[from * od..]);
-            let mut act = vec![0.0; pad * ad];
-            act.extend_from_slice(&self.act[from * ad..]);
-            return Some(Batch::stream_step(obs, act, spec.window, self.len, self.stream_state.clone()));
+            let state = self.stream_state.clone();
+            return Some(Batch::stream_step(&self.obs, &self.act, (od, ad), spec.window, self.len, state));
         }
         if window.is_none() && self.skips_scoring(index) {
             return None;
