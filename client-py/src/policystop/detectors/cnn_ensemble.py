@@ -38,7 +38,7 @@ from torch import nn
 from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
                                          episode_signals, gaussian_nll, keep_prefix,
-                                         masked_signals, pad_episodes, scaled_epochs,
+                                         masked_signals, member_std, pad_episodes, scaled_epochs,
                                          seed_everything, signal_channels, soft_bound)
 from policystop.detectors.mlp_ensemble import EnsembleLinear
 
@@ -93,7 +93,7 @@ class CNNEnsemble(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Masked prefixes [N, C, H] -> member disagreement on the next state [N]."""
         mean, _ = self.predict(x.unsqueeze(1).expand(-1, self.members, -1, -1))
-        return mean.std(dim=0).mean(dim=1)
+        return member_std(mean, 0).mean(dim=1)
 
 
 class CNNPrefixScorer(nn.Module):
@@ -177,7 +177,7 @@ class CNNPrefixScorer(nn.Module):
 
     def disagreement(self, out: torch.Tensor) -> torch.Tensor:
         """Head outputs [..., M, O] -> std across members of the mean, averaged over dims."""
-        return out[..., :self.state_dim].std(dim=-2).mean(dim=-1)
+        return member_std(out[..., :self.state_dim], -2).mean(dim=-1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         steps = obs.shape[1]

@@ -202,6 +202,18 @@ def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor
     return 0.5 * (log_var + (target - mean) ** 2 * torch.exp(-log_var))
 
 
+def member_std(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Unbiased std across the ensemble members along `dim`: the disagreement scores. torch.std
+    costs about 50 ns per element on the CPU here, whatever the layout: for a whole episode
+    (5 members x 200 steps x 25 dims) 1.3 ms against 0.09 ms for the elementwise passes below,
+    most of an MLP ensemble's forward. For one step (125 elements) its single call is cheaper
+    (12 against 58 us), so below a thousand elements it stays."""
+    if x.numel() < 1000:
+        return x.std(dim=dim)
+    deviation = x - x.mean(dim=dim, keepdim=True)
+    return (deviation.pow(2).sum(dim=dim) / (x.shape[dim] - 1)).sqrt()
+
+
 def soft_bound(log_var: torch.Tensor, low: float, high: float) -> torch.Tensor:
     """Smoothly clamps the predicted log-variance into [low, high] (PETS/MBPO style)."""
     log_var = high - nn.functional.softplus(high - log_var)

@@ -17,7 +17,8 @@ from torch import nn
 
 from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         gaussian_nll, scaled_epochs, seed_everything, soft_bound)
+                                         gaussian_nll, member_std, scaled_epochs, seed_everything,
+                                         soft_bound)
 
 
 @dataclasses.dataclass
@@ -80,7 +81,7 @@ class MLPEnsembleScorer(nn.Module):
         obs_n, act_n = self.scaler(obs, act)
         x = torch.cat([obs_n, act_n], dim=1)
         mean, _ = self.ensemble(x.unsqueeze(0).expand(self.ensemble.members, -1, -1))
-        return mean.std(dim=0).mean(dim=1)
+        return member_std(mean, 0).mean(dim=1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         batch, steps = obs.shape[0], obs.shape[1]
