@@ -231,3 +231,42 @@ def test_flow_subnet_matmuls_equal_its_convolutions():
         with torch.no_grad():
             torch.testing.assert_close(subnet.as_matmuls(x), subnet.net(x), rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(subnet(x), subnet.net(x), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape,dim", [((5, 1, 25), 0), ((5, 200, 25), 0), ((3, 200, 5, 25), -2),
+                                       ((2, 40, 3), 0)])
+def test_member_std_equals_torch_std(shape, dim):
+    """The ensembles' disagreement takes its own passes above a thousand elements: still std."""
+    from policystop.detectors.common import member_std
+
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(len(shape))) * 3 + 1
+    torch.testing.assert_close(member_std(x, dim), x.std(dim=dim), rtol=1e-5, atol=1e-6)
+    scripted = torch.jit.script(member_std)
+    torch.testing.assert_close(scripted(x, dim), x.std(dim=dim), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("queries,keys,windows", [(20, 20, 200), (1, 20, 200), (1, 1, 200),
+                                                  (20, 20, 1), (1, 20, 3), (7, 5, 2)])
+def test_tranad_attention_equals_torch_multihead_attention(queries, keys, windows):
+    """Tran-AD's own inference attention computes what nn.MultiheadAttention does, chunked or
+    not, with inputs large enough that the softmax clamp is reached; its training path is
+    torch's, dropout included."""
+    from policystop.detectors.tranad import HeadAttention
+
+    torch.manual_seed(0)
+    ours = HeadAttention(64, 32, dropout=0.1).eval()
+    reference = torch.nn.MultiheadAttention(64, 32, dropout=0.1).eval()
+    reference.load_state_dict(ours.state_dict())
+    query, memory = torch.randn(queries, windows, 64), torch.randn(keys, windows, 64) * 8
+    with torch.no_grad():
+        expected = reference(query, memory, memory, need_weights=False)[0]
+        torch.testing.assert_close(ours(query, memory), expected, rtol=1e-5, atol=1e-5)
+        ours.scores_per_chunk = 7 * queries * keys  # 7 (window, head) pairs per chunk
+        torch.testing.assert_close(torch.jit.script(ours)(query, memory), expected,
+                                   rtol=1e-5, atol=1e-5)
+    ours.train(), reference.train()
+    torch.manual_seed(1)
+    trained = ours(query, memory)
+    torch.manual_seed(1)
+    torch.testing.assert_close(trained, reference(query, memory, memory, need_weights=False)[0],
+                               rtol=0, atol=0)

@@ -51,34 +51,97 @@ class PositionalEncoding(nn.Module):
         return self.dropout(x + self.encoding[:x.shape[0]])
 
 
+SCORES_PER_CHUNK = 1 << 19  # attention scores held at once (2 MiB), whatever the batch
+
+
+class HeadAttention(nn.MultiheadAttention):
+    """nn.MultiheadAttention (same parameters, initialisation and training path) with its own
+    inference. TranAD's heads are 2 wide (d_model 2F, F heads), and torch's CPU attention
+    kernels are built for wide heads: scaled_dot_product_attention was three quarters of a
+    200-window forward. Here a head's two components are broadcast products and the softmax runs
+    over the outermost dimension, with the (window, head) pairs innermost and contiguous. For 200
+    windows and 32 heads, scripted, alternating runs: the encoder's attention 54-71 ms with
+    torch's kernel against 25-34 ms, the decoders' cross-attention 12-17 against 4-6 ms; for
+    one window (StopCheck) the two are within noise. The pairs are taken in chunks only to bound
+    the memory of a large batch: chunk size did not change the speed. Keys and values are both
+    `memory`, as in every TranAD attention."""
+
+    def __init__(self, embed_dim: int, num_heads: int, dropout: float):
+        super().__init__(embed_dim, num_heads, dropout=dropout)
+        self.scores_per_chunk = SCORES_PER_CHUNK
+
+    def forward(self, query: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            return nn.functional.multi_head_attention_forward(
+                query, memory, memory, self.embed_dim, self.num_heads, self.in_proj_weight,
+                self.in_proj_bias, self.bias_k, self.bias_v, self.add_zero_attn, self.dropout,
+                self.out_proj.weight, self.out_proj.bias, training=True, need_weights=False)[0]
+        bias = self.in_proj_bias
+        assert bias is not None  # nn.MultiheadAttention's default, bias=True
+        embed, heads = self.embed_dim, self.num_heads
+        width = embed // heads
+        q = nn.functional.linear(query, self.in_proj_weight[:embed], bias[:embed])
+        kv = nn.functional.linear(memory, self.in_proj_weight[embed:], bias[embed:])
+        q = head_components(q * (1.0 / math.sqrt(width)), heads)  # [width, L, N*H]
+        k, v = head_components(kv[..., :embed], heads), head_components(kv[..., embed:], heads)
+        pairs = q.shape[2]
+        chunk = max(1, self.scores_per_chunk // (q.shape[1] * k.shape[1]))
+        if pairs <= chunk:
+            out = self.attend(q, k, v)
+        else:
+            out = torch.cat([self.attend(q[:, :, start:start + chunk], k[:, :, start:start + chunk],
+                                         v[:, :, start:start + chunk])
+                             for start in range(0, pairs, chunk)], dim=2)
+        out = out.permute(1, 2, 0).reshape(query.shape[0], query.shape[1], embed)
+        return self.out_proj(out)
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """softmax(q k^T) v of head components q [width, L, P], k and v [width, S, P]."""
+        if k.shape[1] == 1:  # a softmax over one key is exactly 1 (the decoders' self-attention)
+            return v.expand(-1, q.shape[1], -1)
+        keys, queries = k.unsqueeze(2), q.unsqueeze(1)
+        scores = keys[0] * queries[0]  # [S, L, P]
+        for c in range(1, q.shape[0]):
+            scores.addcmul_(keys[c], queries[c])
+        # exp of an argument below about -87 leaves torch's vectorised path (100x slower);
+        # a key 30 below the best has weight < 1e-13 either way, under float32's resolution
+        scores.sub_(scores.amax(dim=0)).clamp_(min=-30.0).exp_()
+        scores.div_(scores.sum(dim=0))
+        return (scores.unsqueeze(0) * v.unsqueeze(2)).sum(dim=1)
+
+
+def head_components(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """[L, N, E] -> [E/H, L, N*H]: each of a head's E/H components, (sequence, head) innermost."""
+    steps, batch, embed = x.shape[0], x.shape[1], x.shape[2]
+    return x.reshape(steps, batch * heads, embed // heads).permute(2, 0, 1).contiguous()
+
+
 class EncoderLayer(nn.Module):
     def __init__(self, d_model: int, heads: int, feed_forward: int, dropout: float):
         super().__init__()
-        self.attention = nn.MultiheadAttention(d_model, heads, dropout=dropout)
+        self.attention = HeadAttention(d_model, heads, dropout=dropout)
         self.feed_forward = nn.Sequential(nn.Linear(d_model, feed_forward), nn.LeakyReLU(),
                                           nn.Dropout(dropout), nn.Linear(feed_forward, d_model))
         self.dropout1, self.dropout2 = nn.Dropout(dropout), nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.dropout1(self.attention(x, x, x, need_weights=False)[0])
+        x = x + self.dropout1(self.attention(x, x))
         return x + self.dropout2(self.feed_forward(x))
 
 
 class DecoderLayer(nn.Module):
     def __init__(self, d_model: int, heads: int, feed_forward: int, dropout: float):
         super().__init__()
-        self.self_attention = nn.MultiheadAttention(d_model, heads, dropout=dropout)
-        self.cross_attention = nn.MultiheadAttention(d_model, heads, dropout=dropout)
+        self.self_attention = HeadAttention(d_model, heads, dropout=dropout)
+        self.cross_attention = HeadAttention(d_model, heads, dropout=dropout)
         self.feed_forward = nn.Sequential(nn.Linear(d_model, feed_forward), nn.LeakyReLU(),
                                           nn.Dropout(dropout), nn.Linear(feed_forward, d_model))
         self.dropout1, self.dropout2, self.dropout3 = (nn.Dropout(dropout), nn.Dropout(dropout),
                                                        nn.Dropout(dropout))
 
     def forward(self, target: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        target = target + self.dropout1(self.self_attention(target, target, target,
-                                                            need_weights=False)[0])
-        target = target + self.dropout2(self.cross_attention(target, memory, memory,
-                                                             need_weights=False)[0])
+        target = target + self.dropout1(self.self_attention(target, target))
+        target = target + self.dropout2(self.cross_attention(target, memory))
         return target + self.dropout3(self.feed_forward(target))
 
 
