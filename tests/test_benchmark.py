@@ -36,7 +36,7 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     task = report / "feeding"
     expected = ["evaluation.md", "evaluation.csv", "evaluation.json", "deployment.md",
                 "deployment.csv", "deployment.json", "demonstration.png", "paper_comparison.md",
-                "paper_comparison.json"]
+                "paper_comparison.json", "milestone_scores.csv"]
     expected += [f"{prefix}_feeding-{kind}.png" for kind in KINDS for prefix in ("roc", "scores")]
     missing = [name for name in expected if not (task / name).is_file()]
     assert not missing, missing

@@ -276,7 +276,7 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
                   token: str | None) -> dict:
     from policystop.client import StopCheckClient
     from policystop.data import EpisodeStore
-    from policystop.evaluate import evaluate
+    from policystop.evaluate import evaluate, summary as evaluation_summary
     from policystop.guard import GuardSettings, deployment_row, guarded_rollouts
     from policystop.paper_reference import write_comparison
 
@@ -301,7 +301,7 @@ def evaluate_task(paths: TaskPaths, preset: Preset, server: str, report: Path, w
                                    calibrations[settings.detector]))
     write_deployment(rows, task_report)
     demonstration_figure(paths, preset, server, task_report, token)
-    return {"evaluation": asdict(evaluation), "deployment": [asdict(r) for r in rows],
+    return {"evaluation": evaluation_summary(evaluation), "deployment": [asdict(r) for r in rows],
             "paper_comparison": asdict(comparison)}
 
 

@@ -4,7 +4,8 @@ Every score comes from the server's ScoreEpisodes, i.e. from the exact bundles a
 guarded by; nothing here re-implements a detector. For each detector and each label (the study's
 `failure` and our ground-truth `unsafe`):
 
-- AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200 (reference §1),
+- AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200 (reference §1), with
+  the AUROC's 95 % interval (DeLong),
 - the deployed view at the calibrated per-step thresholds: failures stopped (TPR), successes
   wrongly stopped (conformal calibration bounds this by alpha, up to sampling error), mean
   detection step,
@@ -13,7 +14,9 @@ guarded by; nothing here re-implements a detector. For each detector and each la
   successes any score that grows with time separates them late in the episode; a detector at or
   below this row has shown nothing but episode length.
 
-Outputs: `evaluation.md`, `evaluation.csv`, `evaluation.json`, `roc_<detector>.png` and
+Outputs: `evaluation.md`, `evaluation.csv`, `evaluation.json`, `milestone_scores.csv` (every
+episode's score at every milestone, with its seed and labels: any statistic of the tables can be
+recomputed from it without the server or the bundles), `roc_<detector>.png` and
 `scores_<detector>.png` (the paper's Fig. 2 analogue: score against the threshold band for a
 normal and a failing episode, the stop step marked).
 """
@@ -32,7 +35,8 @@ import numpy as np
 from policystop.calibrate import false_stop_limit
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
-from policystop.metrics import MILESTONES, auroc, fpr_at_tpr, milestone_scores, roc_curve
+from policystop.metrics import (MILESTONES, auroc, auroc_interval, fpr_at_tpr, milestone_scores,
+                                roc_curve)
 from policystop.paper_reference import PAPER_TABLES, comparison_markdown, write_comparison
 
 LABELS = ("failure", "unsafe")
@@ -64,6 +68,8 @@ class DetectorResult:
     auroc: list[float | None]
     fpr_at_tpr95: list[float | None]
     deployed: DeployedView | None
+    # the AUROC's 95 % interval at each milestone (DeLong), None where the AUROC is undefined
+    auroc_interval: list[tuple[float, float] | None] = field(default_factory=list)
 
 
 @dataclass
@@ -75,6 +81,11 @@ class Evaluation:
     results: list[DetectorResult] = field(default_factory=list)
     # label -> AUROC at each milestone of a score equal to the prefix's step count
     elapsed_steps_auroc: dict[str, list[float | None]] = field(default_factory=dict)
+    # Per episode, in the store's order (written to milestone_scores.csv, not evaluation.json):
+    seeds: list[int] = field(default_factory=list)
+    labels: dict[str, list[bool]] = field(default_factory=dict)
+    # detector -> [episode][milestone] aggregated prefix score
+    milestone_scores: dict[str, list[list[float]]] = field(default_factory=dict)
 
 
 def score_store(client: StopCheckClient, detector: str, store: EpisodeStore,
@@ -92,11 +103,11 @@ def score_store(client: StopCheckClient, detector: str, store: EpisodeStore,
     return scores, stops
 
 
-def _metric_or_none(fn, labels: np.ndarray, column: np.ndarray) -> float | None:
+def _metric_or_none(fn, labels: np.ndarray, column: np.ndarray):
     """None where the metric is undefined (a label with only one class on this test set)."""
     if labels.all() or not labels.any():
         return None
-    return float(fn(labels, column))
+    return fn(labels, column)
 
 
 def elapsed_steps_auroc(lengths: Sequence[int], labels: dict[str, np.ndarray],
@@ -152,17 +163,21 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
     out_dir.mkdir(parents=True, exist_ok=True)
     evaluation = Evaluation(test_store=str(test_path), n_episodes=len(store),
                             label_counts={k: int(v.sum()) for k, v in labels.items()},
-                            elapsed_steps_auroc=elapsed_steps_auroc(store.meta("length"), labels))
+                            elapsed_steps_auroc=elapsed_steps_auroc(store.meta("length"), labels),
+                            seeds=[int(s) for s in store.meta("seed")],
+                            labels={k: v.tolist() for k, v in labels.items()})
     for name in detectors:
         info = client.get_detector(name)
         scores, stops = score_store(client, name, store)
         at_milestones = milestone_scores(scores)
+        evaluation.milestone_scores[name] = at_milestones.tolist()
         for label, y in labels.items():
             evaluation.results.append(DetectorResult(
                 detector=name, kind=info.kind, label=label,
                 auroc=[_metric_or_none(auroc, y, c) for c in at_milestones.T],
                 fpr_at_tpr95=[_metric_or_none(fpr_at_tpr, y, c) for c in at_milestones.T],
-                deployed=deployed_view(info, y, stops)))
+                deployed=deployed_view(info, y, stops),
+                auroc_interval=[_metric_or_none(auroc_interval, y, c) for c in at_milestones.T]))
         if plots:
             thresholds = info.calibration.thresholds if info.calibration else None
             plot_scores(out_dir / f"scores_{name}.png", name, scores, labels["failure"],
@@ -180,6 +195,10 @@ def _fmt(value: float | None, digits: int = 2) -> str:
     return f"{value:.{digits}f}"
 
 
+def _fmt_interval(interval: tuple[float, float] | None) -> str:
+    return "–" if interval is None else f"{interval[0]:.2f}–{interval[1]:.2f}"
+
+
 def markdown(evaluation: Evaluation) -> str:
     percents = [f"{round(100 * m / 200)}%" for m in evaluation.milestones]
     lines = [f"# Evaluation of {evaluation.test_store}", "",
@@ -195,11 +214,16 @@ def markdown(evaluation: Evaluation) -> str:
         for r in rows:
             lines.append(f"| {r.detector} | FPR@TPR95 | " + " | ".join(map(_fmt, r.fpr_at_tpr95)) + " |")
             lines.append(f"|  | AUROC | " + " | ".join(map(_fmt, r.auroc)) + " |")
+            if r.auroc_interval:
+                lines.append(f"|  | AUROC 95 % CI | "
+                             + " | ".join(map(_fmt_interval, r.auroc_interval)) + " |")
         baseline = evaluation.elapsed_steps_auroc.get(label)
         if baseline is not None and any(v is not None for v in baseline):
             lines += [f"| elapsed steps (baseline) | AUROC | " + " | ".join(map(_fmt, baseline)) + " |",
                       "", "The baseline's score is the step count: a method at or below its AUROC "
                       "separates no better than episode length does."]
+        if any(r.auroc_interval for r in rows):
+            lines += ["", "CI: DeLong's two-sided 95 % interval of the AUROC on these episodes."]
         lines += ["", f"### Deployed at the calibrated thresholds (label `{label}`)", "",
                   "| Method | alpha | calibration | stopped positives (TPR) | stopped negatives "
                   "| bound | mean detection step |", "|---|---|---|---|---|---|---|"]
@@ -218,9 +242,16 @@ def markdown(evaluation: Evaluation) -> str:
     return "\n".join(lines)
 
 
+def summary(evaluation: Evaluation) -> dict:
+    """The evaluation as JSON, without the per-episode fields (those go to milestone_scores.csv)."""
+    return {k: v for k, v in asdict(evaluation).items()
+            if k not in ("seeds", "labels", "milestone_scores")}
+
+
 def write_reports(evaluation: Evaluation, out_dir: Path) -> None:
     (out_dir / "evaluation.md").write_text(markdown(evaluation))
-    (out_dir / "evaluation.json").write_text(json.dumps(asdict(evaluation), indent=2) + "\n")
+    (out_dir / "evaluation.json").write_text(json.dumps(summary(evaluation), indent=2) + "\n")
+    write_milestone_scores(evaluation, out_dir / "milestone_scores.csv")
     with open(out_dir / "evaluation.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["label", "detector", "kind", "metric",
@@ -228,8 +259,26 @@ def write_reports(evaluation: Evaluation, out_dir: Path) -> None:
         for r in evaluation.results:
             writer.writerow([r.label, r.detector, r.kind, "auroc", *r.auroc])
             writer.writerow([r.label, r.detector, r.kind, "fpr_at_tpr95", *r.fpr_at_tpr95])
+            if r.auroc_interval:
+                for side, metric in ((0, "auroc_ci95_low"), (1, "auroc_ci95_high")):
+                    writer.writerow([r.label, r.detector, r.kind, metric,
+                                     *[None if i is None else i[side] for i in r.auroc_interval]])
         for label, values in evaluation.elapsed_steps_auroc.items():
             writer.writerow([label, "elapsed_steps", "baseline", "auroc", *values])
+
+
+def write_milestone_scores(evaluation: Evaluation, path: Path) -> None:
+    """One row per detector and episode: its seed, labels and score at every milestone."""
+    labels = list(evaluation.labels)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["detector", "episode", "seed", *labels,
+                         *[f"step_{m}" for m in evaluation.milestones]])
+        for detector, rows in evaluation.milestone_scores.items():
+            for i, row in enumerate(rows):
+                writer.writerow([detector, i, evaluation.seeds[i],
+                                 *[int(evaluation.labels[k][i]) for k in labels],
+                                 *[repr(float(v)) for v in row]])
 
 
 # -- figures ---------------------------------------------------------------------------------

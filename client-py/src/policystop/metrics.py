@@ -5,6 +5,10 @@ Positive class = anomaly (a failed rollout), higher score = more anomalous.
 - `roc_curve` / `auroc`: the ROC curve and its trapezoidal area, as sklearn's `roc_curve` + `auc`.
 - `fpr_at_tpr`: the FPR where the ROC first reaches the target TPR (0.95), linearly interpolated
   between the two ROC points around it.
+- `auroc_interval` / `paired_auroc_difference`: DeLong's variance of the AUROC (DeLong, DeLong and
+  Clarke-Pearson 1988, in Sun and Xu's midrank form, 2014) and of the difference of two AUROCs on
+  the same episodes, which are correlated. With 45 failures against 155 successes one AUROC near
+  0.9 has a standard error of about 0.03, so a target or a ranking closer than that is sampling.
 - Milestones: prefix scores are compared at absolute steps 20/40/60/100/150/200 (10..100 % of the
   200-step limit); an episode shorter than a milestone contributes its final score.
 - Deployed view at per-step thresholds: an episode is stopped at the first step t whose prefix
@@ -14,8 +18,10 @@ Positive class = anomaly (a failed rollout), higher score = more anomalous.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -62,6 +68,76 @@ def fpr_at_tpr(labels: Sequence[bool], scores: Sequence[float], target_tpr: floa
         return float(fpr[i])
     fraction = (target_tpr - tpr[i - 1]) / (tpr[i] - tpr[i - 1])
     return float(fpr[i - 1] + fraction * (fpr[i] - fpr[i - 1]))
+
+
+def _midranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks, ties sharing the mean of their positions."""
+    order = np.argsort(values, kind="mergesort")
+    ordered = values[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(ordered)) + 1]
+    ends = np.r_[starts[1:], len(values)]
+    ranks = np.empty(len(values), dtype=np.float64)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
+    return ranks
+
+
+def delong(labels: Sequence[bool], score_sets: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
+    """AUROCs [K] of K score sets on the same episodes and DeLong's covariance of them [K, K]."""
+    score_sets = np.atleast_2d(np.asarray(score_sets, dtype=np.float64))
+    checked = [_check(np.asarray(labels), row) for row in score_sets]
+    labels = checked[0][0]
+    positives, negatives = score_sets[:, labels], score_sets[:, ~labels]
+    m, n = positives.shape[1], negatives.shape[1]
+    # structural components: each failure's share of successes below it, each success's share
+    # of failures above it (ties count half)
+    ranks = np.array([_midranks(row) for row in np.concatenate([positives, negatives], axis=1)])
+    within_pos = np.array([_midranks(row) for row in positives])
+    within_neg = np.array([_midranks(row) for row in negatives])
+    v_pos = (ranks[:, :m] - within_pos) / n
+    v_neg = 1.0 - (ranks[:, m:] - within_neg) / m
+    aurocs = v_pos.mean(axis=1)
+    cov_pos = np.atleast_2d(np.cov(v_pos)) if m > 1 else np.zeros((len(aurocs),) * 2)
+    cov_neg = np.atleast_2d(np.cov(v_neg)) if n > 1 else np.zeros((len(aurocs),) * 2)
+    return aurocs, cov_pos / m + cov_neg / n
+
+
+def _z(level: float) -> float:
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"confidence level {level} must lie in (0, 1)")
+    return NormalDist().inv_cdf(0.5 + level / 2.0)
+
+
+def auroc_interval(labels: Sequence[bool], scores: Sequence[float],
+                   level: float = 0.95) -> tuple[float, float]:
+    """The AUROC's two-sided normal interval with DeLong's variance, clipped to [0, 1]."""
+    (value,), covariance = delong(labels, [scores])
+    half = _z(level) * math.sqrt(max(covariance[0, 0], 0.0))
+    return max(0.0, float(value) - half), min(1.0, float(value) + half)
+
+
+@dataclass
+class AurocDifference:
+    difference: float  # AUROC(a) - AUROC(b)
+    std_error: float
+    low: float  # the difference's two-sided interval at `level`
+    high: float
+    # one-sided p-value of "a ranks the episodes no better than b"; 1.0 when the two score sets
+    # rank every pair alike (zero variance, zero difference)
+    p_a_not_better: float
+
+
+def paired_auroc_difference(labels: Sequence[bool], a: Sequence[float], b: Sequence[float],
+                            level: float = 0.95) -> AurocDifference:
+    """AUROC(a) - AUROC(b) on the same episodes, with DeLong's paired variance."""
+    aurocs, covariance = delong(labels, [a, b])
+    difference = float(aurocs[0] - aurocs[1])
+    std_error = math.sqrt(max(covariance[0, 0] + covariance[1, 1] - 2 * covariance[0, 1], 0.0))
+    half = _z(level) * std_error
+    if std_error > 0:
+        p = NormalDist().cdf(-difference / std_error)
+    else:
+        p = 0.0 if difference > 0 else 1.0
+    return AurocDifference(difference, std_error, difference - half, difference + half, p)
 
 
 def milestone_scores(episode_scores: Sequence[np.ndarray],

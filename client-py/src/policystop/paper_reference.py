@@ -5,6 +5,12 @@ the 200-step maximum; "Single SP" is our `mlp_ensemble`, "Sub-trajectory SP" our
 `PAPER_POLICY_SUCCESS` is the study's unguarded policy success (reference §1). These are the
 study's results on AssistiveGym, not ours: a comparison shows where our tasks, policies or
 detectors behave differently, and `comparison_markdown` says so with the numbers side by side.
+
+Each of the issue's two targets is judged on our point estimates (`met`) and, where the evaluation
+carries its per-episode scores, against the sampling error of this test set (`decided`): the best
+method's DeLong interval against the 0.90 bar, and the paired DeLong interval of "weighted-masked
+minus plain" at 20 % and 30 %. A verdict whose interval crosses the bar is one that another test
+set of the same size could reverse.
 """
 
 from __future__ import annotations
@@ -13,6 +19,10 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+import numpy as np
+
+from policystop.metrics import auroc_interval, paired_auroc_difference
 
 if TYPE_CHECKING:  # evaluate imports this module
     from policystop.evaluate import Evaluation
@@ -76,6 +86,10 @@ class Target:
     ours: str
     paper: str
     met: bool | None  # None: undefined on this test set
+    # True: the 95 % interval lies wholly on the verdict's side of the bar; False: it crosses it;
+    # None: no per-episode scores to tell, or no verdict
+    decided: bool | None = None
+    sampling: str = ""  # the interval(s) behind `decided`
 
 
 @dataclass
@@ -92,36 +106,66 @@ def _failure_metric(evaluation: Evaluation, metric: str) -> dict[str, list[float
     return {r.kind: getattr(r, metric) for r in evaluation.results if r.label == "failure"}
 
 
+def _failure_scores(evaluation: Evaluation, kind: str, milestone: int) -> np.ndarray | None:
+    """The failure label's detector of `kind`: its scores at milestone index `milestone`."""
+    names = [r.detector for r in evaluation.results if r.label == "failure" and r.kind == kind]
+    if len(names) != 1 or names[0] not in evaluation.milestone_scores:
+        return None
+    return np.asarray(evaluation.milestone_scores[names[0]], dtype=np.float64)[:, milestone]
+
+
+def _best_target(evaluation: Evaluation, ours: dict, paper: dict) -> Target:
+    claim = f"the best method reaches AUROC >= {BEST_AUROC_TARGET:.2f} at 100 %"
+    finals = {k: v[-1] for k, v in ours.items() if v[-1] is not None}
+    if not finals:
+        return Target(claim, "undefined", "", None)
+    best = max(finals, key=finals.get)
+    paper_best = max(paper, key=lambda k: paper[k][-1])
+    target = Target(claim, ours=f"{best} {finals[best]:.3f}",
+                    paper=f"{paper_best} {paper[paper_best][-1]:.2f}",
+                    met=finals[best] >= BEST_AUROC_TARGET)
+    scores = _failure_scores(evaluation, best, -1)
+    if scores is not None:
+        low, high = auroc_interval(np.asarray(evaluation.labels["failure"]), scores)
+        target.sampling = f"{best} 95 % CI {low:.3f}–{high:.3f}"
+        target.decided = low >= BEST_AUROC_TARGET if target.met else high < BEST_AUROC_TARGET
+    return target
+
+
+def _flows_target(evaluation: Evaluation, ours: dict, paper: dict) -> Target:
+    wm, plain = ours["wm_mvt_flow"], ours["mvt_flow"]
+    defined = all(v is not None for v in (wm[1], wm[2], plain[1], plain[2]))
+    target = Target(
+        claim="the weighted-masked flow beats the plain flow at 20 % and 30 %",
+        ours=(f"wm {wm[1]:.3f} / {wm[2]:.3f} vs plain {plain[1]:.3f} / {plain[2]:.3f}"
+              if defined else "undefined"),
+        paper=(f"wm {paper['wm_mvt_flow'][1]:.2f} / {paper['wm_mvt_flow'][2]:.2f} vs plain "
+               f"{paper['mvt_flow'][1]:.2f} / {paper['mvt_flow'][2]:.2f}"),
+        met=(wm[1] > plain[1] and wm[2] > plain[2]) if defined else None)
+    pairs = [(_failure_scores(evaluation, "wm_mvt_flow", i), _failure_scores(evaluation, "mvt_flow", i))
+             for i in (1, 2)]
+    if not defined or any(a is None or b is None for a, b in pairs):
+        return target
+    labels = np.asarray(evaluation.labels["failure"])
+    differences = [paired_auroc_difference(labels, a, b) for a, b in pairs]
+    target.sampling = "; ".join(
+        f"wm − plain at {prefix} {d.difference:+.3f} (95 % CI {d.low:+.3f} to {d.high:+.3f}, "
+        f"one-sided p {d.p_a_not_better:.2f})" for prefix, d in zip(("20 %", "30 %"), differences))
+    # met needs both prefixes above zero; missed needs one prefix surely not above it
+    target.decided = (all(d.low > 0 for d in differences) if target.met
+                      else any(d.high <= 0 for d in differences))
+    return target
+
+
 def compare(evaluation: Evaluation, task: str) -> Comparison:
     """Our failure-label AUROCs against the paper's table for `task`, and the issue's two targets."""
     if task not in PAPER_TABLES:
         raise ValueError(f"the paper has no table for task {task!r}; it has {sorted(PAPER_TABLES)}")
     paper = {kind: auroc for kind, (auroc, _) in PAPER_TABLES[task].items()}
     ours = _failure_metric(evaluation, "auroc")
-    targets = []
-
-    finals = {k: v[-1] for k, v in ours.items() if v[-1] is not None}
-    if finals:
-        best = max(finals, key=finals.get)
-        paper_best = max(paper, key=lambda k: paper[k][-1])
-        targets.append(Target(
-            claim=f"the best method reaches AUROC >= {BEST_AUROC_TARGET:.2f} at 100 %",
-            ours=f"{best} {finals[best]:.3f}", paper=f"{paper_best} {paper[paper_best][-1]:.2f}",
-            met=finals[best] >= BEST_AUROC_TARGET))
-    else:
-        targets.append(Target(f"the best method reaches AUROC >= {BEST_AUROC_TARGET:.2f} at 100 %",
-                              "undefined", "", None))
-
+    targets = [_best_target(evaluation, ours, paper)]
     if "wm_mvt_flow" in ours and "mvt_flow" in ours:
-        wm, plain = ours["wm_mvt_flow"], ours["mvt_flow"]
-        defined = all(v is not None for v in (wm[1], wm[2], plain[1], plain[2]))
-        targets.append(Target(
-            claim="the weighted-masked flow beats the plain flow at 20 % and 30 %",
-            ours=(f"wm {wm[1]:.3f} / {wm[2]:.3f} vs plain {plain[1]:.3f} / {plain[2]:.3f}"
-                  if defined else "undefined"),
-            paper=(f"wm {paper['wm_mvt_flow'][1]:.2f} / {paper['wm_mvt_flow'][2]:.2f} vs plain "
-                   f"{paper['mvt_flow'][1]:.2f} / {paper['mvt_flow'][2]:.2f}"),
-            met=(wm[1] > plain[1] and wm[2] > plain[2]) if defined else None))
+        targets.append(_flows_target(evaluation, ours, paper))
 
     differences = [(kind, prefix, value, paper[kind][i])
                    for kind, values in ours.items() if kind in paper
@@ -155,10 +199,16 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
         if metric == "auroc" and baseline is not None:
             lines.append("| elapsed steps (our baseline: the step count as the score) | "
                          + " | ".join(map(fmt, baseline)) + " |")
-    lines += ["", "## Targets", "", "| claim | ours | paper | met |", "|---|---|---|---|"]
+    lines += ["", "## Targets", "",
+              "| claim | ours | paper | met | beyond sampling error | 95 % intervals (DeLong) |",
+              "|---|---|---|---|---|---|"]
     for t in comparison.targets:
-        met = verdict(t.met)
-        lines.append(f"| {t.claim} | {t.ours} | {t.paper} | {met} |")
+        decided = "–" if t.decided is None else ("yes" if t.decided else "no")
+        lines.append(f"| {t.claim} | {t.ours} | {t.paper} | {verdict(t.met)} | {decided} "
+                     f"| {t.sampling or '–'} |")
+    lines += ["", "Beyond sampling error: the interval lies wholly on the verdict's side (for the "
+              "flows, of zero at both prefixes when met, at one prefix when missed); "
+              "\"no\" means a test set of this size could reverse the verdict."]
     lines += ["", f"## Differences of {DIFFERENCE:.2f} AUROC or more", ""]
     if comparison.differences:
         lines += ["| method | prefix | ours | paper |", "|---|---|---|---|"]

@@ -126,3 +126,119 @@ def test_deployed_view_bound_counts_the_conformal_sample():
     evaluation = Evaluation(test_store="t.zarr", n_episodes=200, label_counts={"failure": 113})
     evaluation.results.append(DetectorResult("d", "tranad", "failure", [0.5] * 6, [0.9] * 6, view))
     assert "| 50 rollouts (25 conformal) | 0.09 of 113 | 0.15 of 87 | 0.15 |" in markdown(evaluation)
+
+
+def placement_delong(labels, score_sets):
+    """Reference: DeLong's estimator written out pair by pair (psi = 1, 1/2, 0)."""
+    labels = np.asarray(labels, bool)
+    components = []
+    for scores in score_sets:
+        scores = np.asarray(scores, float)
+        x, y = scores[labels][:, None], scores[~labels][None, :]
+        psi = (x > y) + 0.5 * (x == y)
+        components.append((psi.mean(axis=1), psi.mean(axis=0)))
+    v10 = np.array([c[0] for c in components])
+    v01 = np.array([c[1] for c in components])
+    m, n = v10.shape[1], v01.shape[1]
+    covariance = np.cov(v10) / m + np.cov(v01) / n
+    return v10.mean(axis=1), np.atleast_2d(covariance)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_delong_equals_the_pairwise_definition(seed):
+    from policystop.metrics import delong
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(8, 200))
+    labels = rng.random(n) < rng.uniform(0.15, 0.6)
+    labels[:2] = [True, False]
+    signal = rng.standard_normal(n) + labels * rng.uniform(0, 2)
+    a = signal + 0.5 * rng.standard_normal(n)
+    b = signal + 0.5 * rng.standard_normal(n)
+    if seed % 3 == 0:  # ties within and across classes
+        a, b = np.round(a), np.round(b, 1)
+    aurocs, covariance = delong(labels, [a, b])
+    ref_aurocs, ref_covariance = placement_delong(labels, [a, b])
+    np.testing.assert_allclose(aurocs, ref_aurocs, atol=1e-12)
+    np.testing.assert_allclose(covariance, ref_covariance, atol=1e-12)
+    assert aurocs[0] == pytest.approx(auroc(labels, a), abs=1e-12)
+    assert covariance[0, 1] > 0  # the shared signal correlates the two AUROCs
+
+
+def test_auroc_interval_covers_the_true_auroc_at_its_level():
+    from statistics import NormalDist
+
+    from policystop.metrics import auroc_interval
+
+    # binormal: failures N(d, 1), successes N(0, 1), so the true AUROC is Phi(d / sqrt 2)
+    rng = np.random.default_rng(7)
+    d = 1.2
+    truth = NormalDist().cdf(d / np.sqrt(2))
+    labels = np.r_[np.ones(45, bool), np.zeros(155, bool)]
+    covered = []
+    for _ in range(600):
+        scores = rng.standard_normal(200) + d * labels
+        low, high = auroc_interval(labels, scores)
+        covered.append(low <= truth <= high)
+    # 600 draws: the binomial standard error of a 95 % coverage is 0.009
+    assert 0.925 <= np.mean(covered) <= 0.975
+    assert auroc_interval([1, 1, 0, 0], [3, 4, 1, 2]) == (1.0, 1.0)  # perfect: no spread
+
+
+def test_paired_difference_keeps_its_false_positive_rate_and_finds_a_real_gap():
+    from policystop.metrics import paired_auroc_difference
+
+    rng = np.random.default_rng(11)
+    labels = np.r_[np.ones(45, bool), np.zeros(155, bool)]
+    null_p, gap_p = [], []
+    for _ in range(600):
+        signal = rng.standard_normal(200) + 1.0 * labels
+        equal = paired_auroc_difference(labels, signal + rng.standard_normal(200),
+                                        signal + rng.standard_normal(200))
+        null_p.append(equal.p_a_not_better)
+        better = paired_auroc_difference(labels, signal + 0.2 * rng.standard_normal(200),
+                                         signal + 2.5 * rng.standard_normal(200))
+        gap_p.append(better.p_a_not_better)
+        assert better.low <= better.difference <= better.high
+    # equally good scores: "a better" at the 5 % level about 5 % of the time (binomial s.e. 0.009)
+    assert 0.025 <= np.mean(np.array(null_p) < 0.05) <= 0.075
+    assert np.mean(np.array(gap_p) < 0.05) > 0.8
+    same = paired_auroc_difference(labels, signal, 2 * signal + 1)  # the same ranking
+    assert (same.difference, same.std_error, same.p_a_not_better) == (0.0, 0.0, 1.0)
+
+
+def test_reports_carry_the_auroc_interval_and_every_episodes_milestone_scores(tmp_path):
+    import csv
+    import json
+
+    from policystop.evaluate import (DetectorResult, Evaluation, _metric_or_none, markdown,
+                                     write_reports)
+    from policystop.metrics import auroc_interval
+
+    labels = np.array([True, True, False, False, False])
+    table = np.array([[1.0, 9.0, 9.0, 9.0, 9.0, 9.0], [2.0, 8.0, 8.0, 8.0, 8.0, 8.5],
+                      [3.0, 1.0, 1.0, 1.0, 1.0, 1.0], [0.5, 8.5, 2.0, 2.0, 2.0, 2.0],
+                      [0.25, 2.0, 3.0, 3.0, 3.0, 3.0]])
+    intervals = [_metric_or_none(auroc_interval, labels, c) for c in table.T]
+    assert intervals[0] == auroc_interval(labels, table[:, 0]) and intervals[-1] == (1.0, 1.0)
+    assert _metric_or_none(auroc_interval, np.zeros(5, bool), table[:, 0]) is None
+    evaluation = Evaluation(test_store="t.zarr", n_episodes=5, label_counts={"failure": 2},
+                            seeds=[100, 101, 102, 103, 104], labels={"failure": labels.tolist()},
+                            milestone_scores={"d": table.tolist()})
+    evaluation.results.append(DetectorResult("d", "vae", "failure",
+                                             [auroc(labels, c) for c in table.T], [0.1] * 6, None,
+                                             intervals))
+    write_reports(evaluation, tmp_path)
+    low, high = intervals[0]
+    assert f"|  | AUROC 95 % CI | {low:.2f}–{high:.2f} |" in markdown(evaluation)
+    summary = json.loads((tmp_path / "evaluation.json").read_text())
+    assert "milestone_scores" not in summary and summary["results"][0]["auroc_interval"][-1] == [1, 1]
+    with open(tmp_path / "milestone_scores.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["seed"] for r in rows] == ["100", "101", "102", "103", "104"]
+    assert [r["failure"] for r in rows] == ["1", "1", "0", "0", "0"]
+    # the file alone reproduces the tables: the AUROC at step 40 from its column
+    recomputed = auroc([r["failure"] == "1" for r in rows], [float(r["step_40"]) for r in rows])
+    assert recomputed == evaluation.results[0].auroc[1] == pytest.approx(5 / 6)
+    csv_text = (tmp_path / "evaluation.csv").read_text()
+    assert f"failure,d,vae,auroc_ci95_low,{low}," in csv_text

@@ -1,10 +1,12 @@
 """The paper comparison: the targets' verdicts follow our numbers, differences are listed."""
 
+import numpy as np
 import pytest
 
 from policystop.evaluate import DetectorResult, Evaluation
 from policystop.paper_reference import (PAPER_POLICY_SUCCESS, PAPER_TABLES, compare,
                                         comparison_markdown, write_comparison)
+from policystop.metrics import auroc
 
 KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
 
@@ -85,3 +87,46 @@ def test_the_elapsed_steps_baseline_is_listed_under_the_auroc_table_only():
     assert text.count(row) == 1 and text.index(row) < text.index("## FPR@TPR95")
     # a baseline is no method: it takes no part in the targets
     assert [t.met for t in compare(evaluation, "feeding").targets] == [False, False]
+
+
+def evaluation_with_scores(scores: dict[str, np.ndarray], labels: np.ndarray) -> Evaluation:
+    """An evaluation whose tables come from per-episode milestone scores [E, 6] per kind."""
+    evaluation = Evaluation(test_store="test.zarr", n_episodes=len(labels),
+                            label_counts={"failure": int(labels.sum())},
+                            seeds=list(range(len(labels))), labels={"failure": labels.tolist()})
+    for kind, table in scores.items():
+        name = f"scratch_itch-{kind}"
+        evaluation.milestone_scores[name] = table.tolist()
+        evaluation.results.append(DetectorResult(
+            name, kind, "failure", [auroc(labels, c) for c in table.T], [0.5] * 6, None))
+    return evaluation
+
+
+def test_targets_are_judged_against_the_sampling_error():
+    rng = np.random.default_rng(3)
+    labels = np.r_[np.ones(45, bool), np.zeros(155, bool)]
+    signal = rng.standard_normal((200, 6)) + 1.8 * labels[:, None]
+
+    def noisy(scale):
+        return signal + scale * rng.standard_normal((200, 6))
+
+    # the wm flow far ahead, the best AUROC far above 0.90: both verdicts hold beyond sampling
+    clear = compare(evaluation_with_scores({"wm_mvt_flow": noisy(0.1), "mvt_flow": noisy(3.0),
+                                            "cnn_ensemble": signal + 1.2 * labels[:, None]},
+                                           labels), "scratch_itch")
+    best, flows = clear.targets
+    assert best.met and best.decided and best.sampling.startswith("cnn_ensemble 95 % CI 0.9")
+    assert flows.met and flows.decided and "one-sided p 0.00" in flows.sampling
+
+    # two flows of equal quality, and a best method near the bar: neither verdict is decided
+    close_evaluation = evaluation_with_scores({"wm_mvt_flow": noisy(1.0), "mvt_flow": noisy(1.0),
+                                               "cnn_ensemble": noisy(0.45)}, labels)
+    best, flows = compare(close_evaluation, "scratch_itch").targets
+    assert best.decided is False, best
+    assert flows.decided is False, flows
+    text = comparison_markdown(close_evaluation, compare(close_evaluation, "scratch_itch"))
+    assert "| beyond sampling error |" in text and "wm − plain at 20 %" in text
+
+    # without per-episode scores the point verdicts stand alone
+    assert [t.decided for t in compare(evaluation_with({k: [0.95] * 6 for k in KINDS}),
+                                       "feeding").targets] == [None, None]
