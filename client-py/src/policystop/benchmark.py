@@ -531,7 +531,7 @@ def run(tasks: list[str], preset_name: str, workdir: Path, report: Path, stages:
 
 
 def summary_markdown(summary: dict) -> str:
-    from policystop.paper_reference import verdict
+    from policystop.paper_reference import sampling_verdict, verdict
 
     lines = [f"# policystop benchmark ({summary['preset']})", "",
              f"Tasks: {', '.join(summary['tasks'])}; seed {summary['seed']}; test seeds "
@@ -556,7 +556,10 @@ def summary_markdown(summary: dict) -> str:
                          f"{fmt(r['auroc'][5])} | {split} |")
         lines.append("")
         for t in result["paper_comparison"]["targets"]:
-            lines.append(f"- {t['claim']}: {verdict(t['met'])} (ours {t['ours']}; paper {t['paper']})")
+            sampling = (f"; beyond sampling error: {sampling_verdict(t['decided'])} ({t['sampling']})"
+                        if t["sampling"] else "")
+            lines.append(f"- {t['claim']}: {verdict(t['met'])} (ours {t['ours']}; paper {t['paper']})"
+                         + sampling)
         lines.append("")
     return "\n".join(lines)
 

@@ -80,6 +80,11 @@ def verdict(met: bool | None) -> str:
     return "undefined" if met is None else ("yes" if met else "**no**")
 
 
+def sampling_verdict(decided: bool | None) -> str:
+    """Whether a target's verdict holds beyond the sampling error (`Target.decided`)."""
+    return "–" if decided is None else ("yes" if decided else "no")
+
+
 @dataclass
 class Target:
     claim: str
@@ -203,8 +208,7 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
               "| claim | ours | paper | met | beyond sampling error | 95 % intervals (DeLong) |",
               "|---|---|---|---|---|---|"]
     for t in comparison.targets:
-        decided = "–" if t.decided is None else ("yes" if t.decided else "no")
-        lines.append(f"| {t.claim} | {t.ours} | {t.paper} | {verdict(t.met)} | {decided} "
+        lines.append(f"| {t.claim} | {t.ours} | {t.paper} | {verdict(t.met)} | {sampling_verdict(t.decided)} "
                      f"| {t.sampling or '–'} |")
     lines += ["", "Beyond sampling error: the interval lies wholly on the verdict's side (for the "
               "flows, of zero at both prefixes when met, at one prefix when missed); "

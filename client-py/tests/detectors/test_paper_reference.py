@@ -127,6 +127,21 @@ def test_targets_are_judged_against_the_sampling_error():
     text = comparison_markdown(close_evaluation, compare(close_evaluation, "scratch_itch"))
     assert "| beyond sampling error |" in text and "wm − plain at 20 %" in text
 
+    # the benchmark's summary states both verdicts in the same words
+    from dataclasses import asdict
+
+    from policystop.benchmark import summary_markdown
+    from policystop.evaluate import summary
+
+    result = {"evaluation": summary(close_evaluation), "deployment": [],
+              "paper_comparison": asdict(compare(close_evaluation, "scratch_itch"))}
+    lines = summary_markdown({"preset": "paper", "tasks": ["scratch_itch"], "seed": 0,
+                              "seeds": {"test": [0, 199], "calibration": [0, 99]},
+                              "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
+                              "seconds": 1.0, "results": {"scratch_itch": result}}).splitlines()
+    assert (f"- {flows.claim}: **no** (ours {flows.ours}; paper {flows.paper}); beyond sampling "
+            f"error: no ({flows.sampling})") in lines
+
     # without per-episode scores the point verdicts stand alone
     assert [t.decided for t in compare(evaluation_with({k: [0.95] * 6 for k in KINDS}),
                                        "feeding").targets] == [None, None]
