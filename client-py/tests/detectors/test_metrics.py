@@ -17,13 +17,18 @@ def sklearn_fpr_at_tpr(labels, scores, target=0.95):
     return np.interp(target, tpr[i - 1:i + 1], fpr[i - 1:i + 1])
 
 
-@pytest.mark.parametrize("seed", range(20))
-def test_roc_metrics_equal_sklearn(seed):
-    rng = np.random.default_rng(seed)
+def random_episodes(rng):
+    """10-300 episodes, 10-60 % of them failures (at least one of each), and scores that
+    separate them by a random margin."""
     n = int(rng.integers(10, 300))
     labels = rng.random(n) < rng.uniform(0.1, 0.6)
     labels[:2] = [True, False]
-    scores = rng.standard_normal(n) + labels * rng.uniform(0, 2)
+    return labels, rng.standard_normal(n) + labels * rng.uniform(0, 2)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_roc_metrics_equal_sklearn(seed):
+    labels, scores = random_episodes(np.random.default_rng(seed))
     if seed % 3 == 0:  # ties, as from running-max or clipped scores
         scores = np.round(scores, 1)
     fpr, tpr, thresholds = roc_curve(labels, scores)
@@ -149,10 +154,8 @@ def test_delong_equals_the_pairwise_definition(seed):
     from policystop.metrics import delong
 
     rng = np.random.default_rng(seed)
-    n = int(rng.integers(8, 200))
-    labels = rng.random(n) < rng.uniform(0.15, 0.6)
-    labels[:2] = [True, False]
-    signal = rng.standard_normal(n) + labels * rng.uniform(0, 2)
+    labels, signal = random_episodes(rng)
+    n = len(labels)
     a = signal + 0.5 * rng.standard_normal(n)
     b = signal + 0.5 * rng.standard_normal(n)
     if seed % 3 == 0:  # ties within and across classes
