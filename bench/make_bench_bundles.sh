@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Reproducibly makes the benchmark's detector bundles: real bundles of all six kinds, trained
+# Reproducibly makes the benchmark's detector bundles: real bundles of every kind (the paper's six,
+# the envelope, phase-conditioned novelty) and the combination phase_novelty OR envelope, trained
 # briefly (quality is irrelevant to speed; shapes are what matter: obs 25, act 7, horizon 200),
-# calibrated on held-out demonstrations, plus a 200-episode test set for ScoreEpisodes.
+# calibrated on held-out demonstrations, plus a 200-episode test set for ScoreEpisodes. 40
+# calibration demonstrations: the combination's alpha/2 = 0.05 needs 19 conformal episodes.
 #
 #   bench/make_bench_bundles.sh [OUT_DIR]      (default bench/out)
 #
@@ -16,12 +18,14 @@ if [ ! -d "$OUT/demos.zarr" ]; then
   "$PY" -m policystop.cli collect --task feeding --episodes 50 --out "$OUT/demos.zarr" --seed-start 0
 fi
 if [ ! -d "$OUT/calib.zarr" ]; then
-  "$PY" -m policystop.cli collect --task feeding --episodes 20 --out "$OUT/calib.zarr" --seed-start 1000
+  "$PY" -m policystop.cli collect --task feeding --episodes 40 --out "$OUT/calib.zarr" --seed-start 1000
 fi
 if [ ! -f "$OUT/models/.done" ]; then
   rm -rf "$OUT/models"
   "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds all --out "$OUT/models" \
       --seed 0 --epochs-scale "$EPOCHS_SCALE"
+  "$PY" -m policystop.cli combine --detector "$OUT/models/phase_novelty" \
+      --envelope "$OUT/models/envelope" --out "$OUT/models/phase_novelty_or_envelope"
   "$PY" -m policystop.cli calibrate --bundles "$OUT/models" --episodes "$OUT/calib.zarr" \
       --source demonstrations --alpha 0.1
   touch "$OUT/models/.done"

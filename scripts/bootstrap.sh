@@ -24,7 +24,7 @@ install_python_env() {
   "$VENV/bin/pip" install --quiet -c "$ROOT/client-py/constraints.txt" setuptools grpcio-tools
   # No build isolation: the stub generator uses the pinned grpcio-tools installed above.
   "$VENV/bin/pip" install --quiet -c "$ROOT/client-py/constraints.txt" --no-build-isolation \
-    -e "$ROOT/client-py[dev]"
+    -e "$ROOT/client-py[pipeline,dev]"
   echo "$want" > "$stamp"
 }
 

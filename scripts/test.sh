@@ -9,8 +9,5 @@ log "cargo clippy"
 cargo clippy --release --locked --all-targets --quiet -- -D warnings
 log "cargo test"
 cargo test --release --locked --quiet
-# Two runs: each tree's conftest is imported as `conftest`, so they cannot share one process.
-log "pytest: Python unit tests"
-python -m pytest -q client-py/tests "$@"
-log "pytest: end-to-end tests against the real server"
-python -m pytest -q tests "$@"
+log "pytest: Python unit tests and end-to-end tests against the real server"
+python -m pytest -q client-py/tests tests "$@"

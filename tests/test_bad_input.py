@@ -10,8 +10,8 @@ import grpc
 import numpy as np
 import pytest
 
-import make_bundles as mb
-from conftest import IDLE_TIMEOUT_MS, MAX_MESSAGE_BYTES
+from tests.fixtures import make_bundles as mb
+from tests.servers import IDLE_TIMEOUT_MS, MAX_MESSAGE_BYTES
 from policystop.client import (FailClosedCause, PolicyStopError, SessionOpenError,
                                StopCheckClient, StopReason)
 from policystop.v1 import policystop_pb2 as pb

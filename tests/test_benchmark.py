@@ -10,11 +10,14 @@ import sys
 
 import pytest
 
-from conftest import SERVER_BIN
+from tests.servers import SERVER_BIN
 
+from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import false_stop_limit
 
-KINDS = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae", "tranad")
+KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope and phase-conditioned novelty
+DETECTORS = PRESETS["smoke"].detectors  # the kinds, then the combination
+COMBINATION = "phase_novelty_or_envelope"
 
 
 def run_benchmark(workdir, report, *extra):
@@ -37,7 +40,7 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     expected = ["evaluation.md", "evaluation.csv", "evaluation.json", "deployment.md",
                 "deployment.csv", "deployment.json", "demonstration.png", "paper_comparison.md",
                 "paper_comparison.json", "milestone_scores.csv"]
-    expected += [f"{prefix}_feeding-{kind}.png" for kind in KINDS for prefix in ("roc", "scores")]
+    expected += [f"{prefix}_feeding-{kind}.png" for kind in DETECTORS for prefix in ("roc", "scores")]
     missing = [name for name in expected if not (task / name).is_file()]
     assert not missing, missing
     for name in ("summary.md", "summary.json"):
@@ -47,25 +50,44 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     assert summary["preset"] == "smoke" and summary["seed"] == 0
     evaluation = summary["results"]["feeding"]["evaluation"]
     assert evaluation["n_episodes"] == 12
-    assert {r["detector"] for r in evaluation["results"]} == {f"feeding-{k}" for k in KINDS}
+    assert set(KINDS) > {"envelope", "phase_novelty"} and COMBINATION in DETECTORS
+    assert {r["detector"] for r in evaluation["results"]} == {f"feeding-{k}" for k in DETECTORS}
+    # the evaluations a clock cannot win, for every calibrated detector
+    assert {v["detector"] for v in evaluation["lead_times"]} == {f"feeding-{k}" for k in DETECTORS}
+    # a verdict needs failures and successes (the smoke policy may fail every rollout)
+    judged = 0 < evaluation["label_counts"]["failure"] < evaluation["n_episodes"]
+    assert {v["detector"] for v in evaluation["verdicts"] if v["label"] == "failure"} == (
+        {f"feeding-{k}" for k in DETECTORS if k != "envelope"} if judged else set())
+    text = (task / "evaluation.md").read_text()
+    assert "### Time-matched AUROC (label `failure`)" in text
+    assert "## Stopped before harm (calibrated thresholds, offline)" in text
+    assert judged == ("Beats both baselines (step count and envelope)"
+                      in (report / "summary.md").read_text())
     comparison = json.loads((task / "paper_comparison.json").read_text())
     assert comparison["task"] == "feeding" and comparison["paper_test_success"] == 0.83
     assert comparison["test_success"] == 1 - evaluation["label_counts"]["failure"] / 12
     deployment = summary["results"]["feeding"]["deployment"]
-    assert [d["episodes"] for d in deployment] == [3] * len(KINDS)
+    assert [d["episodes"] for d in deployment] == [3] * len(DETECTORS)
     for d in deployment:
         assert abs(d["success"] + d["failure"] + d["stopped"] - 1.0) < 1e-9
-    for kind, d in zip(KINDS, deployment):
+    for kind, d in zip(DETECTORS, deployment):
         manifest = json.loads((workdir / "models" / f"feeding-{kind}" / "manifest.json").read_text())
         calibration = manifest["calibration"]
         assert calibration["source"] == "demonstrations"
         assert len(calibration["thresholds"]) == 200
-        assert 1 <= calibration["n_conformal"] < calibration["n_episodes"]
+        if kind == COMBINATION:  # each part at alpha / 2, the union at alpha
+            assert calibration["method"] == "alpha_split" and set(calibration["thresholds"]) == {0.0}
+            assert calibration.get("n_conformal") is None
+            parts = manifest["training"]["components"]
+            assert [c["kind"] for c in parts] == ["phase_novelty", "envelope"]
+            assert all(c["calibration"]["alpha"] == calibration["alpha"] / 2 for c in parts)
+        else:
+            assert 1 <= calibration["n_conformal"] < calibration["n_episodes"]
         # the false-stop limit comes from the served calibration, on the successes guarded
         assert d["detector"] == f"feeding-{kind}"
         assert d["unguarded_successes"] == round(3 * d["unguarded_success"])
         assert d["successes_lost_limit"] == false_stop_limit(
-            calibration["alpha"], d["unguarded_successes"], calibration["n_conformal"])
+            calibration["alpha"], d["unguarded_successes"], calibration.get("n_conformal"))
 
     second = run_benchmark(workdir, report)
     assert second.returncode == 0, second.stderr[-4000:]
@@ -78,7 +100,7 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     ran = [l for l in fewer.stderr.splitlines() if "[benchmark" in l and l.endswith(": running")]
     assert ran and all("feeding/guard-" in l for l in ran), ran
     summary = json.loads((report / "summary.json").read_text())
-    assert [d["episodes"] for d in summary["results"]["feeding"]["deployment"]] == [2] * len(KINDS)
+    assert [d["episodes"] for d in summary["results"]["feeding"]["deployment"]] == [2] * len(DETECTORS)
     assert summary["preset_values"]["guard_episodes"] == 2
     bad = run_benchmark(workdir, report, "--guard-episodes", "0")
     assert bad.returncode != 0 and "--guard-episodes must be at least 1" in bad.stderr

@@ -15,8 +15,8 @@ from google.protobuf import descriptor_pb2
 from grpc_health.v1 import health_pb2
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-import make_bundles as mb
-from conftest import REPO, health_status
+from tests.fixtures import make_bundles as mb
+from tests.servers import REPO, health_status
 from policystop.bundle import read_manifest, sha256_file
 from policystop.client import PolicyStopError, SessionOpenError
 

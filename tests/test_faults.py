@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 import torch
 
-import make_bundles as mb
-from conftest import health_status, start_server
+from tests.fixtures import make_bundles as mb
+from tests.servers import health_status, start_server
 from policystop.bundle import read_manifest, write_bundle
 from policystop.client import FailClosedCause, SessionOpenError, StopCheckClient, StopReason
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import start_server
+from tests.servers import start_server
 from policystop.calibrate import calibrate_bundle
 from policystop.client import SessionOpenError, StopCheckClient
 from policystop.detectors import Trajectory, make_detector

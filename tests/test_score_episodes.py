@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-import make_bundles as mb
+from tests.fixtures import make_bundles as mb
 from policystop.bundle import read_manifest
 
 

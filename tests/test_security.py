@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-import make_bundles as mb
-from conftest import SERVER_BIN, health_status, start_server, torch_library_dir
+from tests.fixtures import make_bundles as mb
+from tests.servers import SERVER_BIN, health_status, start_server, torch_library_dir
 from policystop.client import (FailClosedCause, PolicyStopError, SessionOpenError,
                                StopCheckClient)
 

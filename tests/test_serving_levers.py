@@ -1,5 +1,6 @@
-"""The serving levers of issue 7, end to end: cross-session batching, the `receptive_field()`
-window, the `score_step` stream of the real sub-trajectory CNN, and `--score-every`. Each must
+"""The serving levers (BENCHMARKS.md), end to end: cross-session batching, the `receptive_field()`
+window, the `score_step` streams of the real sub-trajectory CNN and of the two time-indexed kinds
+(the envelope and phase-conditioned novelty), and `--score-every`. Each must
 leave every served score equal to the full-prefix score of the same module computed in Python (to
 1e-5), except where --score-every repeats a score by design.
 """
@@ -13,17 +14,22 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import make_bundles as mb
-from conftest import start_server
+from tests.fixtures import make_bundles as mb
+from tests.servers import start_server
 from policystop.bundle import Manifest, write_bundle
+from policystop.calibrate import calibrate_bundle
 from policystop.client import StopCheckClient, StopReason
 from policystop.detectors import make_detector
+from policystop.detectors.combination import combine_bundles
 from policystop.detectors.common import Trajectory
 
 T = 50
 WINDOWED = "lever-windowed"
 LYING = "lever-lying-window"
 STREAMED = "lever-cnn-stream"
+ENVELOPE = "lever-envelope"
+NOVELTY = "lever-phase-novelty"
+EITHER = "lever-novelty-or-envelope"
 LYING_STREAM = "lever-lying-stream"
 FRAGILE_STREAM = "lever-fragile-stream"
 HUGE_STREAM = "lever-huge-stream"
@@ -104,10 +110,11 @@ class FragileStream(mb.CumulativeMeanDetector):
         return total / lengths, total[:, None]
 
 
-def streamed_cnn(stats: mb.Statistics) -> torch.jit.ScriptModule:
-    """The real sub-trajectory CNN (`score_step` streaming), briefly trained on fixture episodes."""
+def trained_streaming(kind: str, stats: mb.Statistics, **config) -> torch.jit.ScriptModule:
+    """A real detector of `kind` that streams through `score_step`, briefly trained on fixture
+    episodes."""
     episodes = [Trajectory(*mb.normal_episode(stats, seed=300 + i, length=T)) for i in range(16)]
-    detector = make_detector("cnn_ensemble", epochs=1, horizon=T)
+    detector = make_detector(kind, horizon=T, **config)
     detector.fit(episodes[:12], episodes[12:], seed=0)
     return torch.jit.script(detector.module)
 
@@ -129,7 +136,14 @@ def lever_models(tmp_path_factory):
             aggregation="instantaneous", calibration=None))
 
     calibrated(WINDOWED, "fixture_windowed", torch.jit.script(WindowedDetector(stats).eval()), 0)
-    calibrated(STREAMED, "cnn_ensemble", streamed_cnn(stats), 1)
+    calibrated(STREAMED, "cnn_ensemble", trained_streaming("cnn_ensemble", stats, epochs=1), 1)
+    calibrated(ENVELOPE, "envelope", trained_streaming("envelope", stats), 7)
+    calibrated(NOVELTY, "phase_novelty", trained_streaming("phase_novelty", stats), 8)
+    # novelty OR envelope, alpha split between them (the combination streams both states)
+    combine_bundles(models / NOVELTY, models / ENVELOPE, models / EITHER)
+    rng = np.random.default_rng(409)
+    calibrate_bundle(models / EITHER, [Trajectory(*mb.draw_episode(stats, rng, T, scale=1.0))
+                                       for _ in range(40)], 0.2, "demonstrations")
     calibrated(FRAGILE_STREAM, "fixture_fragile_stream",
                torch.jit.script(FragileStream(stats, seed=5).eval()), 2)
     refused(LYING, "fixture_lying", torch.jit.script(LyingWindow(stats, seed=3).eval()))
@@ -171,7 +185,8 @@ def run_sessions(target: str, detector: str, episodes: list, prefix: str) -> lis
     return scores
 
 
-@pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED, STREAMED])
+@pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED, STREAMED, ENVELOPE, NOVELTY,
+                                      EITHER])
 def test_batched_concurrent_sessions_match_python(batching_server, lever_models, detector):
     episodes = [mb.normal_episode(lever_models.statistics, seed=100 + i, length=T)
                 for i in range(8)]
@@ -188,7 +203,7 @@ def test_a_streaming_claim_that_changes_scores_is_refused(batching_server):
     assert HUGE_STREAM in log and "1 <= state size <= 16384" in log, log[-3000:]
     with StopCheckClient(batching_server.target) as client:
         names = {d.name for d in client.list_detectors()}
-    assert {WINDOWED, STREAMED} <= names and not {LYING, LYING_STREAM, HUGE_STREAM} & names
+    assert {WINDOWED, STREAMED, ENVELOPE, NOVELTY} <= names and not {LYING, LYING_STREAM, HUGE_STREAM} & names
 
 
 def test_a_lost_stream_state_stops_the_episode_and_scores_nothing_after(batching_server,

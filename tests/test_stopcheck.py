@@ -11,7 +11,7 @@ import grpc
 import numpy as np
 import pytest
 
-import make_bundles as mb
+from tests.fixtures import make_bundles as mb
 from policystop.bundle import read_manifest
 from policystop.client import (READER_THREAD_PREFIX, FailClosedCause, SessionOpenError,
                                StopCheckClient, StopReason)

@@ -1,13 +1,15 @@
 //! Per-step cost of a bundle's module called directly from Rust on one thread (no gRPC, no pool),
 //! as StopCheck calls it on 200-step episodes: `score_last` on the growing prefix (or its last
 //! `window` steps), or for a streaming module `score_step` on its window with the carried state.
+//! Besides the quantiles over all steps it prints the median of the first ten steps against the
+//! last ten, so a cost that grows with the prefix shows.
 //!
 //!   cargo run --release --example module_bench -- BUNDLE_DIR [EPISODES] [profiling:0|1] [window]
 
 use std::time::Instant;
 
 use policystop_server::bundle::load_bundle;
-use policystop_server::inference::Batch;
+use policystop_server::scoring::Batch;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -22,6 +24,7 @@ fn main() -> anyhow::Result<()> {
     let d = load_bundle("b", &dir)?;
     let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_dim, d.manifest.max_horizon);
     let mut samples = Vec::new();
+    let (mut early, mut late) = (Vec::new(), Vec::new());
     let mut first = Vec::new();
     let mut x = 1u32;
     let mut rnd = move || {
@@ -45,7 +48,16 @@ fn main() -> anyhow::Result<()> {
                 std::hint::black_box(d.module.score_last(&b)?);
             }
             let us = started.elapsed().as_secs_f64() * 1e6;
-            if e > 0 { samples.push(us) } else { first.push(us) }
+            if e > 0 {
+                samples.push(us);
+                if t <= 10 {
+                    early.push(us)
+                } else if t > h - 10 {
+                    late.push(us)
+                }
+            } else {
+                first.push(us)
+            }
         }
     }
     first.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -53,5 +65,13 @@ fn main() -> anyhow::Result<()> {
     samples.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let q = |p: f64| samples[((samples.len() - 1) as f64 * p) as usize];
     println!("{} p50 {:.0} us  p90 {:.0}  p99 {:.0}  min {:.0}", dir.display(), q(0.5), q(0.9), q(0.99), samples[0]);
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    };
+    if !early.is_empty() && !late.is_empty() {
+        let (at_start, at_end) = (median(&mut early), median(&mut late));
+        println!("steps 1-10 p50 {:.0} us, steps {}-{} p50 {:.0} us ({:.2}x)", at_start, h - 9, h, at_end, at_end / at_start);
+    }
     Ok(())
 }

@@ -9,7 +9,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use crate::error::BundleError;
-use crate::inference::{self, ScoringModule};
+use crate::scoring::{self, ScoringModule};
 
 pub const SCHEMA_VERSION: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -115,11 +115,39 @@ impl Manifest {
     }
 }
 
-/// A loaded, verified and warmed-up detector.
+#[cfg(test)]
+impl Manifest {
+    /// A valid manifest for unit tests of the logic that only reads one; calibrated when
+    /// `thresholds` are given (one per step of `max_horizon`).
+    pub fn for_tests(obs_dim: usize, act_dim: usize, max_horizon: usize, aggregation: Aggregation, thresholds: Option<Vec<f32>>) -> Self {
+        Manifest {
+            schema_version: SCHEMA_VERSION,
+            kind: "test".into(),
+            obs_dim,
+            act_dim,
+            max_horizon,
+            aggregation,
+            module_file: "module.pt".into(),
+            module_sha256: "0".repeat(64),
+            torch_version: "2.13.0".into(),
+            calibration: thresholds.map(|thresholds| Calibration {
+                method: "functional_conformal".into(),
+                alpha: 0.1,
+                n_episodes: 20,
+                source: "demonstrations".into(),
+                thresholds,
+                n_conformal: Some(10),
+            }),
+        }
+    }
+}
+
+/// A loaded, verified and warmed-up detector. The module is shared with the inference pool's
+/// jobs, which need nothing else of the detector.
 pub struct Detector {
     pub name: String,
     pub manifest: Manifest,
-    pub module: ScoringModule,
+    pub module: Arc<ScoringModule>,
 }
 
 /// What start-up made of one bundle directory.
@@ -191,8 +219,8 @@ pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
     }
     let module = tch::CModule::load_data(&mut Cursor::new(bytes)).map_err(BundleError::Load)?;
     let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_dim);
-    inference::warm_up(&module, manifest.max_horizon)?;
-    Ok(Detector { name: name.to_owned(), manifest, module })
+    scoring::warm_up(&module, manifest.max_horizon)?;
+    Ok(Detector { name: name.to_owned(), manifest, module: Arc::new(module) })
 }
 
 #[cfg(test)]

@@ -46,6 +46,8 @@ pub enum InferenceError {
     Panicked,
     #[error("inference pool is shut down")]
     PoolClosed,
+    #[error("the module call returned no score")]
+    NoScore,
 }
 
 /// Why a session could not be opened; the stream ends with the mapped status.

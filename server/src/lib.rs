@@ -4,11 +4,14 @@
 pub mod auth;
 pub mod bundle;
 pub mod config;
+pub mod convert;
+pub mod episode;
 pub mod error;
 pub mod health;
 pub mod inference;
 pub mod metrics;
 pub mod oversize;
+pub mod scoring;
 pub mod server;
 pub mod service;
 pub mod session;

@@ -4,7 +4,8 @@ use std::net::SocketAddr;
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
 
-use crate::pb::StopReason;
+use crate::episode::StopReason;
+use crate::pb;
 
 pub const STEP_LATENCY: &str = "policystop_step_latency_seconds";
 pub const SESSIONS_OPEN: &str = "policystop_sessions_open";
@@ -33,8 +34,10 @@ pub fn set_open_sessions(n: usize) {
     metrics::gauge!(SESSIONS_OPEN).set(n as f64);
 }
 
+/// The `reason` label is the proto enum name, as docs/server.md lists it.
 pub fn record_stop(detector: &str, reason: StopReason) {
-    metrics::counter!(STOPS, "detector" => detector.to_owned(), "reason" => reason.as_str_name())
+    let reason = pb::StopReason::from(reason).as_str_name();
+    metrics::counter!(STOPS, "detector" => detector.to_owned(), "reason" => reason)
         .increment(1);
 }
 

@@ -1,4 +1,5 @@
-//! The tonic handlers: thin translations between the protocol and sessions / inference.
+//! The tonic handlers: thin translations between the protocol and sessions / inference; the
+//! message conversions themselves live in `convert`.
 
 use std::collections::HashMap;
 use std::pin::Pin;
@@ -12,13 +13,16 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::{debug, info, warn};
 
-use crate::bundle::{Aggregation, Detector};
+use crate::bundle::Detector;
 use crate::config::SessionConfig;
+use crate::convert::{self, detector_info};
+use crate::episode::{check_episode, score_episode, Step};
 use crate::error::{OpenError, ScoreError};
-use crate::inference::{Batch, InferencePool};
+use crate::inference::InferencePool;
 use crate::metrics;
 use crate::pb::{self, policy_stop_server::PolicyStop, stop_check_request, stop_check_response};
-use crate::session::{Session, SessionTable};
+use crate::scoring::Batch;
+use crate::session::{Session, SessionClaim, SessionTable};
 
 /// The detectors that passed loading, by name. Empty until loading has finished.
 pub type DetectorSet = HashMap<String, Arc<Detector>>;
@@ -97,32 +101,6 @@ impl PolicyStop for PolicyStopService {
             Some(d) => Ok(Response::new(detector_info(&d))),
             None => Err(Status::not_found(format!("unknown detector `{name}`"))),
         }
-    }
-}
-
-pub fn detector_info(d: &Detector) -> pb::DetectorInfo {
-    let m = &d.manifest;
-    pb::DetectorInfo {
-        name: d.name.clone(),
-        kind: m.kind.clone(),
-        obs_dim: m.obs_dim as u32,
-        act_dim: m.act_dim as u32,
-        max_horizon: m.max_horizon as u32,
-        aggregation: match m.aggregation {
-            Aggregation::Instantaneous => pb::Aggregation::Instantaneous,
-            Aggregation::RunningMax => pb::Aggregation::RunningMax,
-        } as i32,
-        calibration: m.calibration.as_ref().map(|c| pb::Calibration {
-            method: c.method.clone(),
-            alpha: c.alpha,
-            n_episodes: c.n_episodes,
-            source: c.source.clone(),
-            thresholds: c.thresholds.clone(),
-            n_conformal: c.n_conformal.unwrap_or(0),
-        }),
-        module_sha256: m.module_sha256.clone(),
-        torch_version: m.torch_version.clone(),
-        schema_version: m.schema_version,
     }
 }
 
@@ -209,7 +187,7 @@ async fn serve_session(
                 return Err(status);
             }
         };
-        let decision = decide(state, &mut session, &step).await;
+        let decision = decide(state, &mut session, step.into()).await;
         send(tx, stop_check_response::Kind::Decision(decision)).await?;
     }
 }
@@ -232,7 +210,7 @@ fn check_client_text(field: &'static str, text: &str) -> Result<(), OpenError> {
 fn open_session(
     state: &ServiceState,
     open: &pb::OpenSession,
-) -> Result<(Session, crate::session::SessionClaim), OpenError> {
+) -> Result<(Session, SessionClaim), OpenError> {
     if open.detector.is_empty() {
         return Err(OpenError::Empty("detector"));
     }
@@ -263,22 +241,21 @@ fn open_session(
     Ok((session, claim))
 }
 
-async fn decide(state: &ServiceState, session: &mut Session, step: &pb::Step) -> pb::StepDecision {
+async fn decide(state: &ServiceState, session: &mut Session, step: Step) -> pb::StepDecision {
     let started = Instant::now();
-    let mut decision = match session.check(step) {
+    let decision = match session.check(&step) {
         Err(rejection) => session.reject(step.index, &rejection),
-        Ok(()) => match session.push(step) {
+        Ok(()) => match session.push(&step) {
             Some(batch) => {
-                let scored = state.pool.score_newest(Arc::clone(session.detector()), batch).await;
+                let scored = state.pool.score_newest(Arc::clone(&session.detector().module), batch).await;
                 session.record_scored(step.index, scored)
             }
             None => session.record_unscored(step.index),
         },
     };
     let elapsed = started.elapsed();
-    decision.server_latency_us = (elapsed.as_micros() as u64).max(1);
     metrics::observe_step_latency(&session.detector().name, elapsed.as_secs_f64());
-    decision
+    convert::step_decision(decision, (elapsed.as_micros() as u64).max(1))
 }
 
 async fn send(tx: &Outbound, kind: stop_check_response::Kind) -> Result<(), Status> {
@@ -296,10 +273,8 @@ async fn score_episodes(
         .ok_or_else(|| ScoreError::UnknownDetector(request.detector.clone()))?;
     let m = &detector.manifest;
     for (index, episode) in request.episodes.iter().enumerate() {
-        validate_episode(m, episode).map_err(|problem| ScoreError::BadEpisode {
-            index,
-            id: episode.episode_id.clone(),
-            problem,
+        check_episode(m, episode.length as usize, &episode.observations, &episode.actions).map_err(|problem| {
+            ScoreError::BadEpisode { index, id: episode.episode_id.clone(), problem: problem.to_string() }
         })?;
     }
     let n = request.episodes.len();
@@ -309,49 +284,13 @@ async fn score_episodes(
             let steps = episode.length as usize;
             let raw = state
                 .pool
-                .score_all(Arc::clone(&detector), Batch::single(episode.observations, episode.actions, steps))
+                .score_all(Arc::clone(&detector.module), Batch::single(episode.observations, episode.actions, steps))
                 .await
                 .map_err(|source| ScoreError::Inference { index, id: episode.episode_id.clone(), source })?;
-            Ok::<_, ScoreError>(episode_scores(&detector, episode.episode_id, &raw))
+            Ok::<_, ScoreError>(convert::episode_scores(episode.episode_id, score_episode(&detector.manifest, &raw)))
         }
     });
     let episodes = futures::future::try_join_all(jobs).await?;
     metrics::record_episodes_scored(&detector.name, n);
     Ok(pb::ScoreEpisodesResponse { episodes })
-}
-
-fn validate_episode(m: &crate::bundle::Manifest, episode: &pb::Episode) -> Result<(), String> {
-    let t = episode.length as usize;
-    if t == 0 || t > m.max_horizon {
-        return Err(format!("length {t} outside 1..={}", m.max_horizon));
-    }
-    for (field, values, dim) in [("observations", &episode.observations, m.obs_dim), ("actions", &episode.actions, m.act_dim)] {
-        if values.len() != t * dim {
-            return Err(format!("{field} has {} values, expected length {t} x {dim}", values.len()));
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(format!("{field}[{}][{}] is NaN or infinite", i / dim, i % dim));
-        }
-    }
-    Ok(())
-}
-
-/// Aggregates the module's raw prefix scores and finds the first threshold crossing.
-fn episode_scores(detector: &Detector, episode_id: String, raw: &[f32]) -> pb::EpisodeScores {
-    let m = &detector.manifest;
-    let mut aggregate = None;
-    let scores: Vec<f32> = raw
-        .iter()
-        .map(|&r| {
-            let s = m.aggregation.fold(aggregate, r);
-            aggregate = Some(s);
-            s
-        })
-        .collect();
-    let stop_index = scores
-        .iter()
-        .enumerate()
-        .position(|(t, &s)| m.threshold(t).is_some_and(|thr| s > thr || !s.is_finite()))
-        .map(|t| t as u32);
-    pb::EpisodeScores { episode_id, scores, stop_index }
 }

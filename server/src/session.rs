@@ -5,18 +5,17 @@ use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
 
 use crate::bundle::Detector;
+use crate::episode::{self, InvalidInput, Step, StepDecision, Stop, StopReason};
 use crate::error::{InferenceError, OpenError};
-use crate::inference::{Batch, Scored};
 use crate::metrics;
-use crate::pb::{Step, StepDecision, StopReason};
+use crate::scoring::{Batch, Scored};
 
 /// Why a step was refused without touching the session.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Rejection {
     OutOfOrder { expected: u32, got: u32 },
     HorizonExceeded { index: u32, max_steps: usize },
-    InvalidShape { field: &'static str, expected: usize, got: usize },
-    NonFinite { field: &'static str, position: usize },
+    Input(InvalidInput),
 }
 
 impl Rejection {
@@ -24,21 +23,23 @@ impl Rejection {
         match self {
             Rejection::OutOfOrder { .. } => StopReason::StepOutOfOrder,
             Rejection::HorizonExceeded { .. } => StopReason::HorizonExceeded,
-            Rejection::InvalidShape { .. } => StopReason::InvalidShape,
-            Rejection::NonFinite { .. } => StopReason::NonFiniteInput,
+            Rejection::Input(problem) => problem.reason(),
         }
     }
 
+    /// StopCheck's wording: a step is one row, so its fields are named without a row.
     pub fn detail(&self) -> String {
         match self {
             Rejection::OutOfOrder { expected, got } => format!("expected step {expected}, got {got}"),
             Rejection::HorizonExceeded { index, max_steps } => {
                 format!("step {index} is past the maximum episode length of {max_steps} steps")
             }
-            Rejection::InvalidShape { field, expected, got } => {
-                format!("{field} has {got} values, the detector expects {expected}")
+            Rejection::Input(InvalidInput::Shape { field, got, dim, .. }) => {
+                format!("{field} has {got} values, the detector expects {dim}")
             }
-            Rejection::NonFinite { field, position } => format!("{field}[{position}] is NaN or infinite"),
+            Rejection::Input(InvalidInput::NonFinite { field, column, .. }) => {
+                format!("{field}[{column}] is NaN or infinite")
+            }
         }
     }
 }
@@ -57,7 +58,7 @@ pub struct Session {
     /// The step whose `score_step` failed: the state is gone, so no later step can be scored.
     stream_lost: Option<u32>,
     aggregate: Option<f32>,
-    stopped: Option<(StopReason, u32)>,
+    stopped: Option<Stop>,
     score_every: usize,
     score_phase: usize,
 }
@@ -112,7 +113,8 @@ impl Session {
         self.len as u32
     }
 
-    /// Checks a step against the session without changing it.
+    /// Checks a step against the session without changing it: its index, the episode limit, then
+    /// its inputs by the rule ScoreEpisodes applies to whole episodes.
     pub fn check(&self, step: &Step) -> Result<(), Rejection> {
         let expected = self.expected_index();
         if step.index != expected {
@@ -122,17 +124,8 @@ impl Session {
             return Err(Rejection::HorizonExceeded { index: step.index, max_steps: self.max_steps });
         }
         let m = &self.detector.manifest;
-        for (field, values, expected) in
-            [("observation", &step.observation, m.obs_dim), ("action", &step.action, m.act_dim)]
-        {
-            if values.len() != expected {
-                return Err(Rejection::InvalidShape { field, expected, got: values.len() });
-            }
-            if let Some(position) = values.iter().position(|v| !v.is_finite()) {
-                return Err(Rejection::NonFinite { field, position });
-            }
-        }
-        Ok(())
+        episode::check_inputs([("observation", &step.observation, m.obs_dim), ("action", &step.action, m.act_dim)], 1)
+            .map_err(Rejection::Input)
     }
 
     /// Buffers a checked step and returns what the module must score for it: the whole prefix,
@@ -184,7 +177,7 @@ impl Session {
         }
         match self.aggregate {
             Some(score) => {
-                if score > self.threshold(index) {
+                if episode::stops(score, self.threshold(index)) {
                     self.latch(StopReason::ThresholdCrossed, index);
                 }
                 self.decision(index, Some(score), true, String::new())
@@ -205,7 +198,7 @@ impl Session {
     pub fn record_scored(&mut self, index: u32, scored: Result<Scored, InferenceError>) -> StepDecision {
         let streaming = !self.stream_state.is_empty();
         let raw = scored.and_then(|Scored { scores, states }| {
-            let raw = scores.first().copied().ok_or(InferenceError::PoolClosed)?;
+            let raw = scores.first().copied().ok_or(InferenceError::NoScore)?;
             Ok((raw, states))
         });
         match raw {
@@ -235,13 +228,15 @@ impl Session {
         }
     }
 
-    /// The answer to an accepted step, given the module's raw score of the new prefix.
+    /// The answer to an accepted step, given the module's raw score of the new prefix. A
+    /// non-finite raw score is a detector failure, not a score: it stops the session as such and
+    /// never enters the aggregate.
     pub fn record(&mut self, index: u32, raw: Result<f32, InferenceError>) -> StepDecision {
         match raw {
             Ok(raw) if raw.is_finite() => {
                 let score = self.detector.manifest.aggregation.fold(self.aggregate, raw);
                 self.aggregate = Some(score);
-                if score > self.threshold(index) {
+                if episode::stops(score, self.threshold(index)) {
                     self.latch(StopReason::ThresholdCrossed, index);
                 }
                 self.decision(index, Some(score), true, String::new())
@@ -267,27 +262,13 @@ impl Session {
 
     fn latch(&mut self, reason: StopReason, index: u32) {
         if self.stopped.is_none() {
-            self.stopped = Some((reason, index));
+            self.stopped = Some(Stop { reason, index });
             metrics::record_stop(&self.detector.name, reason);
         }
     }
 
     fn decision(&self, index: u32, score: Option<f32>, accepted: bool, detail: String) -> StepDecision {
-        let (reason, stop_index) = match self.stopped {
-            Some((reason, at)) => (reason, Some(at)),
-            None => (StopReason::Unspecified, None),
-        };
-        StepDecision {
-            index,
-            score,
-            threshold: self.threshold(index),
-            stop: self.stopped.is_some(),
-            reason: reason as i32,
-            stop_index,
-            accepted,
-            detail,
-            server_latency_us: 0,
-        }
+        StepDecision { index, score, threshold: self.threshold(index), stopped: self.stopped, accepted, detail }
     }
 }
 
@@ -358,8 +339,8 @@ impl Drop for SessionClaim {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bundle::{Aggregation, Calibration, Manifest};
-    use crate::inference::{ScoringModule, StreamSpec};
+    use crate::bundle::{Aggregation, Manifest};
+    use crate::scoring::{ScoringModule, StreamSpec};
 
     /// A detector whose module is never called: sessions only read its manifest.
     fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
@@ -372,29 +353,11 @@ mod tests {
             .unwrap();
         Arc::new(Detector {
             name: "d".into(),
-            manifest: Manifest {
-                schema_version: 1,
-                kind: "test".into(),
-                obs_dim: 2,
-                act_dim: 1,
-                max_horizon: thresholds.len(),
-                aggregation,
-                module_file: "module.pt".into(),
-                module_sha256: "0".repeat(64),
-                torch_version: "2.13.0".into(),
-                calibration: Some(Calibration {
-                    method: "functional_conformal".into(),
-                    alpha: 0.1,
-                    n_episodes: 20,
-                    source: "demonstrations".into(),
-                    thresholds,
-                    n_conformal: Some(10),
-                }),
-            },
-            module: match stream {
+            manifest: Manifest::for_tests(2, 1, thresholds.len(), aggregation, Some(thresholds)),
+            module: Arc::new(match stream {
                 Some(spec) => ScoringModule::new(module, 2, 1).assume_stream(spec),
                 None => ScoringModule::new(module, 2, 1),
-            },
+            }),
         })
     }
 
@@ -417,15 +380,15 @@ mod tests {
     fn running_max_crosses_its_step_threshold_and_stays_stopped() {
         let mut s = Session::new(detector(Aggregation::RunningMax, vec![1.0, 1.0, 5.0, 5.0]), usize::MAX);
         let d0 = feed(&mut s, &ok(0), 0.5);
-        assert!(!d0.stop && d0.accepted && d0.score == Some(0.5) && d0.threshold == 1.0);
+        assert!(!d0.stop() && d0.accepted && d0.score == Some(0.5) && d0.threshold == 1.0);
         let d1 = feed(&mut s, &ok(1), 2.0);
-        assert!(d1.stop);
-        assert_eq!(d1.reason, StopReason::ThresholdCrossed as i32);
-        assert_eq!(d1.stop_index, Some(1));
+        assert!(d1.stop());
+        assert_eq!(d1.reason(), Some(StopReason::ThresholdCrossed));
+        assert_eq!(d1.stop_index(), Some(1));
         // The running max stays 2.0 < 5.0, yet the stop is sticky.
         let d2 = feed(&mut s, &ok(2), 0.1);
         assert_eq!(d2.score, Some(2.0));
-        assert!(d2.stop && d2.stop_index == Some(1) && d2.threshold == 5.0);
+        assert!(d2.stop() && d2.stop_index() == Some(1) && d2.threshold == 5.0);
     }
 
     #[test]
@@ -451,14 +414,14 @@ mod tests {
             let rejection = s.check(&bad).unwrap_err();
             assert_eq!(rejection.reason(), reason, "{bad:?}");
             let d = s.reject(bad.index, &rejection);
-            assert!(d.stop && !d.accepted && d.score.is_none() && !d.detail.is_empty());
+            assert!(d.stop() && !d.accepted && d.score.is_none() && !d.detail.is_empty());
             assert_eq!(s.expected_index(), 1);
         }
         // The first rejection latched the stop; the session still scores the next good step.
         let d = feed(&mut s, &ok(1), 0.7);
-        assert!(d.accepted && d.stop);
-        assert_eq!(d.reason, StopReason::InvalidShape as i32);
-        assert_eq!(d.stop_index, Some(1));
+        assert!(d.accepted && d.stop());
+        assert_eq!(d.reason(), Some(StopReason::InvalidShape));
+        assert_eq!(d.stop_index(), Some(1));
         assert_eq!(d.score, Some(0.7));
     }
 
@@ -471,7 +434,7 @@ mod tests {
         let rejection = s.check(&ok(2)).unwrap_err();
         assert_eq!(rejection, Rejection::HorizonExceeded { index: 2, max_steps: 2 });
         let d = s.reject(2, &rejection);
-        assert_eq!(d.reason, StopReason::HorizonExceeded as i32);
+        assert_eq!(d.reason(), Some(StopReason::HorizonExceeded));
         assert_eq!(d.threshold, f32::INFINITY, "no threshold past the horizon");
     }
 
@@ -487,12 +450,32 @@ mod tests {
         s.check(&ok(0)).unwrap();
         s.push(&ok(0));
         let d = s.record(0, Ok(f32::NAN));
-        assert!(d.stop && d.accepted && d.score.is_none());
-        assert_eq!(d.reason, StopReason::DetectorFailure as i32);
+        assert!(d.stop() && d.accepted && d.score.is_none());
+        assert_eq!(d.reason(), Some(StopReason::DetectorFailure));
         s.check(&ok(1)).unwrap();
         s.push(&ok(1));
         let d = s.record(1, Err(InferenceError::PoolClosed));
         assert!(d.detail.contains("shut down"));
+    }
+
+    #[test]
+    fn a_module_call_without_a_score_is_a_detector_failure() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        s.push(&ok(0));
+        let d = s.record_scored(0, Ok(Scored::default()));
+        assert!(d.stop() && d.accepted && d.score.is_none());
+        assert_eq!(d.reason(), Some(StopReason::DetectorFailure));
+        assert_eq!(d.detail, InferenceError::NoScore.to_string());
+    }
+
+    #[test]
+    fn rejection_details_name_the_step_field_and_position() {
+        let s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        let detail = |step: Step| s.check(&step).unwrap_err().detail();
+        assert_eq!(detail(step(0, vec![1.0], vec![0.1])), "observation has 1 values, the detector expects 2");
+        assert_eq!(detail(step(0, vec![1.0, f32::NAN], vec![0.1])), "observation[1] is NaN or infinite");
+        assert_eq!(detail(step(0, vec![1.0, 2.0], vec![f32::NEG_INFINITY])), "action[0] is NaN or infinite");
+        assert_eq!(detail(step(3, vec![1.0, 2.0], vec![0.1])), "expected step 0, got 3");
     }
 
     #[test]
@@ -513,13 +496,13 @@ mod tests {
         s.record(0, Ok(1.0));
         assert!(s.push(&ok(1)).is_none());
         let d = s.record_unscored(1);
-        assert_eq!((d.score, d.stop, d.accepted), (Some(1.0), false, true));
+        assert_eq!((d.score, d.stop(), d.accepted), (Some(1.0), false, true));
         let b = s.push(&ok(2)).expect("step 2 is scored");
         assert_eq!(b.steps, 3, "the scored step still sees the whole prefix");
         let d = s.record(2, Ok(0.2));
-        assert!(d.stop, "running max 1.0 > threshold 0.5");
+        assert!(d.stop(), "running max 1.0 > threshold 0.5");
         assert!(s.push(&ok(3)).is_none());
-        assert_eq!(s.record_unscored(3).stop_index, Some(2));
+        assert_eq!(s.record_unscored(3).stop_index(), Some(2));
     }
 
     #[test]
@@ -586,14 +569,14 @@ mod tests {
         ] {
             let mut s = streaming(vec![9.0; 8]);
             s.push(&obs_of(0));
-            assert!(!s.record_scored(0, Ok(Scored { scores: vec![0.5], states: vec![1.0, 1.0] })).stop);
+            assert!(!s.record_scored(0, Ok(Scored { scores: vec![0.5], states: vec![1.0, 1.0] })).stop());
             s.push(&obs_of(1));
             let d = s.record_scored(1, failure);
-            assert!(d.stop && d.stop_index == Some(1));
-            assert_eq!(d.reason, StopReason::DetectorFailure as i32);
+            assert!(d.stop() && d.stop_index() == Some(1));
+            assert_eq!(d.reason(), Some(StopReason::DetectorFailure));
             assert!(s.push(&obs_of(2)).is_none(), "nothing left to score from");
             let d = s.record_unscored(2);
-            assert!(d.stop && d.accepted && d.score.is_none() && d.detail.contains("lost at step 1"), "{d:?}");
+            assert!(d.stop() && d.accepted && d.score.is_none() && d.detail.contains("lost at step 1"), "{d:?}");
         }
     }
 

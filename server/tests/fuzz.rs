@@ -16,9 +16,9 @@ use std::sync::Arc;
 use policystop_server::auth::AuthToken;
 use policystop_server::bundle::{Aggregation, Calibration, Detector, Manifest};
 use policystop_server::config::Config;
+use policystop_server::episode::{Step, StopReason};
 use policystop_server::error::InferenceError;
-use policystop_server::inference::ScoringModule;
-use policystop_server::pb::{Step, StopReason};
+use policystop_server::scoring::ScoringModule;
 use policystop_server::session::Session;
 use proptest::prelude::*;
 
@@ -51,7 +51,7 @@ fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
                 n_conformal: Some(10),
             }),
         },
-        module: ScoringModule::new(module, OBS_DIM, ACT_DIM),
+        module: Arc::new(ScoringModule::new(module, OBS_DIM, ACT_DIM)),
     })
 }
 
@@ -184,7 +184,7 @@ proptest! {
 
         let mut expected: u32 = 0;
         let mut aggregate: Option<f32> = None;
-        let mut first_stop: Option<(i32, Option<u32>)> = None;
+        let mut first_stop: Option<(Option<StopReason>, Option<u32>)> = None;
         for op in ops {
             let index = match op.index {
                 IndexChoice::Expected => expected,
@@ -196,7 +196,7 @@ proptest! {
                 (Err(rejection), Some(reason)) => {
                     prop_assert_eq!(rejection.reason(), reason, "{:?}", rejection);
                     let d = session.reject(step.index, &rejection);
-                    prop_assert!(!d.accepted && d.stop && d.score.is_none() && !d.detail.is_empty());
+                    prop_assert!(!d.accepted && d.stop() && d.score.is_none() && !d.detail.is_empty());
                     prop_assert_eq!(session.expected_index(), expected, "a rejection changes nothing");
                     d
                 }
@@ -220,7 +220,7 @@ proptest! {
                                     prop_assert_eq!(d.score, Some(folded));
                                 }
                                 _ => {
-                                    prop_assert!(d.score.is_none() && d.stop);
+                                    prop_assert!(d.score.is_none() && d.stop());
                                 }
                             }
                             d
@@ -240,7 +240,7 @@ proptest! {
                     prop_assert_eq!(d.threshold, thresholds[step.index as usize]);
                     if let Some(score) = d.score {
                         if score > d.threshold {
-                            prop_assert!(d.stop);
+                            prop_assert!(d.stop());
                         }
                     }
                     d
@@ -252,11 +252,11 @@ proptest! {
             };
             prop_assert_eq!(decision.index, step.index);
             match first_stop {
-                None if decision.stop => first_stop = Some((decision.reason, decision.stop_index)),
-                None => prop_assert_eq!(decision.reason, StopReason::Unspecified as i32),
+                None if decision.stop() => first_stop = Some((decision.reason(), decision.stop_index())),
+                None => prop_assert_eq!(decision.reason(), None, "no reason while not stopped"),
                 Some(first) => {
-                    prop_assert!(decision.stop, "stop is sticky");
-                    prop_assert_eq!((decision.reason, decision.stop_index), first, "the first stop stays");
+                    prop_assert!(decision.stop(), "stop is sticky");
+                    prop_assert_eq!((decision.reason(), decision.stop_index()), first, "the first stop stays");
                 }
             }
             prop_assert!(session.expected_index() as usize <= max_steps);

@@ -1,4 +1,4 @@
-"""Per-step stop thresholds by functional conformal prediction (reference §7; FAIL-Detect, SAFE).
+"""Per-step stop thresholds by functional conformal prediction (as in FAIL-Detect and SAFE).
 
 From n_total held-out *successful* episodes (held-out demonstrations, fully offline, or successful
 policy rollouts disjoint from the test set), split at random (seeded) into
@@ -12,29 +12,38 @@ Episodes shorter than the horizon (a success ends the episode): in the conformal
 contributes only the steps it has; its r_i is the max over its own steps, exactly the event
 "stopped while it ran", so the guarantee holds. In the band part a finished episode holds its
 final score to the horizon, as the evaluation protocol scores a normal episode shorter than a
-milestone (reference §1). Counting only the band episodes still running at t made mu_t and
-sigma_t rest on the few slowest successes late in an episode: on Feeding at paper size one
-success's jump gave a threshold spike of 1300x its neighbours at step 56 (MLP ensemble). The
-band is only the thresholds' shape, fitted on episodes apart from the conformal part, so holding
+milestone. Counting only the band episodes still running at t would make mu_t and sigma_t
+rest on the few slowest successes late in an episode, where one success's jump spikes the
+threshold of its step. The band is only the thresholds' shape, fitted on episodes apart from the conformal part, so holding
 changes no guarantee. sigma_t is floored at 1e-3 x its median over steps so that a step where all
 scores agree cannot make every threshold infinite.
+
+A combination bundle (`detectors.combination`, kind `either`: detector OR envelope) is calibrated
+by the alpha split (`calibrate_alpha_split`): each component gets functional conformal thresholds
+at alpha/2 on the same episodes, so by the union bound a new success is stopped with probability
+<= alpha/2 + alpha/2.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import os
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 from scipy.stats import beta, betabinom, binom
 
-from policystop.bundle import CALIBRATION_SOURCES, Calibration, load_bundle, set_calibration
+from policystop.bundle import (CALIBRATION_SOURCES, Calibration, Manifest, load_bundle,
+                               set_calibration, write_bundle)
+from policystop.detectors import combination
 from policystop.detectors.base import score_episodes
 from policystop.detectors.common import Trajectory
 
 METHOD = "functional_conformal"
+ALPHA_SPLIT = "alpha_split"  # a combination's calibration: its components' at alpha/2 each
 SIGMA_FLOOR = 1e-3  # relative to the median sigma over steps
 
 
@@ -101,23 +110,43 @@ def nonconformity(episode_scores: Sequence[np.ndarray], mu: np.ndarray,
     return np.array([np.max((s[:horizon] - mu[:len(s)]) / sigma[:len(s)]) for s in episode_scores])
 
 
+def conformal_first_split(n_total: int, alpha: float, band_fraction: float) -> tuple[int, int]:
+    """(band, conformal) counts: `split_sizes`, unless that leaves the conformal part fewer
+    episodes than alpha needs; then the band gives them up, down to its least of 2. The sizes
+    depend on n and alpha only, never on the scores, so the guarantee is unchanged; a smaller
+    band only makes the thresholds' shape noisier."""
+    n_band, n_conformal = split_sizes(n_total, band_fraction)
+    needed = min_conformal_episodes(alpha)
+    if n_conformal < needed:
+        n_band = max(2, n_total - needed)
+    return n_band, n_total - n_band
+
+
 def functional_conformal(episode_scores: Sequence[np.ndarray], alpha: float, horizon: int,
-                         source: str, band_fraction: float = 0.5, seed: int = 0) -> Calibration:
-    """Thresholds [horizon] from aggregated prefix scores of held-out successful episodes."""
+                         source: str, band_fraction: float = 0.5, seed: int = 0,
+                         n_band: int | None = None) -> Calibration:
+    """Thresholds [horizon] from aggregated prefix scores of held-out successful episodes.
+    `n_band` (optional) sets the band's episode count instead of `band_fraction`."""
     if source not in CALIBRATION_SOURCES:
         raise CalibrationError(f"source {source!r} not in {CALIBRATION_SOURCES}")
     if not 0.0 < alpha < 1.0:
         raise CalibrationError(f"alpha {alpha} outside (0, 1)")
     n_total = len(episode_scores)
-    n_band, n_conformal = split_sizes(n_total, band_fraction)
+    if n_band is None:
+        n_band, n_conformal = split_sizes(n_total, band_fraction)
+        sizes = lambda n: split_sizes(n, band_fraction)  # noqa: E731
+        split = f"split {band_fraction:.2f}"
+    else:
+        n_conformal = n_total - n_band
+        sizes = lambda n: (n_band, n - n_band)  # noqa: E731
+        split = f"with a band of {n_band}"
     needed = min_conformal_episodes(alpha)
     if n_band < 2 or n_conformal < needed:
         enough = next(n for n in itertools.count(n_total + 1)
-                      if split_sizes(n, band_fraction)[0] >= 2
-                      and split_sizes(n, band_fraction)[1] >= needed)
+                      if sizes(n)[0] >= 2 and sizes(n)[1] >= needed)
         raise CalibrationError(
             f"alpha={alpha} needs >= {needed} conformal episodes (n >= 1/alpha - 1) and >= 2 for "
-            f"the band; {n_total} episodes split {band_fraction:.2f} give {n_band} band + "
+            f"the band; {n_total} episodes {split} give {n_band} band + "
             f"{n_conformal} conformal. Provide at least {enough} episodes or raise alpha.")
     order = np.random.default_rng(seed).permutation(n_total)
     mu, sigma = band([episode_scores[i] for i in order[:n_band]], horizon)
@@ -133,8 +162,48 @@ def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory
     """Scores `episodes` with the bundle's exported module (as the server will), calibrates, and
     writes the calibration into the bundle's manifest."""
     module, manifest = load_bundle(directory)
+    if manifest.kind == combination.KIND:
+        return calibrate_alpha_split(directory, module, manifest, episodes, alpha, source,
+                                     band_fraction, seed)
     scores = score_episodes(module, episodes, manifest.aggregation, manifest.max_horizon)
     calibration = functional_conformal(scores, alpha, manifest.max_horizon, source,
                                        band_fraction, seed)
     set_calibration(directory, calibration)
     return calibration
+
+
+def calibrate_alpha_split(directory: str | os.PathLike, module, manifest: Manifest,
+                          episodes: Sequence[Trajectory], alpha: float, source: str,
+                          band_fraction: float = 0.5, seed: int = 0) -> Calibration:
+    """A combination bundle: each component gets functional conformal thresholds at alpha/2 on
+    the same `episodes` (its own seeded split: seed, seed + 1), written into the module's buffers
+    `thresholds_a`, `thresholds_b`; the module is saved again (so `module_sha256` changes) and the
+    manifest's calibration holds alpha with thresholds all 0 (the module's score is > 0 exactly
+    where a component would stop). The components' calibrations are recorded under `training`.
+
+    Union bound: P(a new success is stopped) <= P(a stops it) + P(b stops it) <= alpha/2 + alpha/2.
+    At alpha/2 a component needs twice the conformal episodes (>= 2/alpha - 1), so where the
+    default split leaves fewer the band gives them up (`conformal_first_split`)."""
+    scores = combination.component_scores(module, list(episodes), manifest.max_horizon)
+    components = manifest.training.get("components")
+    if not isinstance(components, list) or len(components) != len(scores):
+        raise CalibrationError(f"{directory}: a combination's manifest must list its "
+                               f"{len(scores)} components under training.components")
+    half = alpha / 2
+    calibrations = []
+    for i, component_scores in enumerate(scores):
+        n_band, _ = conformal_first_split(len(episodes), half, band_fraction)
+        calibrations.append(functional_conformal(component_scores, half, manifest.max_horizon,
+                                                 source, band_fraction, seed + i, n_band=n_band))
+    with torch.no_grad():
+        for name, calibration in zip(("thresholds_a", "thresholds_b"), calibrations):
+            getattr(module, name).copy_(torch.tensor(calibration.thresholds, dtype=torch.float32))
+    for i, (entry, calibration) in enumerate(zip(components, calibrations)):
+        entry["calibration"] = {**dataclasses.asdict(calibration), "seed": seed + i}
+    # No n_conformal: it states how many episodes set *one* conformal quantile, whose
+    # beta-binomial false-stop spread (false_stop_probability) does not describe a union of two;
+    # the components' own n_conformal are under training.components.
+    manifest.calibration = Calibration(method=ALPHA_SPLIT, alpha=alpha, n_episodes=len(episodes),
+                                       source=source, thresholds=[0.0] * manifest.max_horizon)
+    write_bundle(directory, module, manifest)
+    return manifest.calibration

@@ -5,20 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from policystop import benchmark, evaluate, soak
-from policystop.detectors import commands as detector_commands
-from policystop.envs import commands as sim_commands
-from policystop.policy import commands as policy_commands
+from policystop.commands import benchmark, detectors, evaluate, policy, sim
 
-# Each stage registers its own subcommands; each subcommand sets `func`.
-STAGES = (sim_commands, policy_commands, detector_commands, evaluate, benchmark, soak)
+# Each group registers its own subcommands, in this order in --help; each subcommand sets `func`.
+GROUPS = (sim, policy, detectors, evaluate, benchmark)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="policystop", description=__doc__)
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for stage in STAGES:
-        stage.register(subparsers)
+    for group in GROUPS:
+        group.register(subparsers)
     return parser
 
 

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from policystop.data import Episode, EpisodeStore, EpisodeWriter
-from policystop.envs.registry import MAX_EPISODE_STEPS, TASKS, make_env
+from policystop.envs.registry import TASKS, make_env
+from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.progress import progress_bar
 
 GENERATOR = "scripted-demonstrator"

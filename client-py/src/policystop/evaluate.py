@@ -4,8 +4,8 @@ Every score comes from the server's ScoreEpisodes, i.e. from the exact bundles a
 guarded by; nothing here re-implements a detector. For each detector and each label (the study's
 `failure` and our ground-truth `unsafe`):
 
-- AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200 (reference §1), with
-  the AUROC's 95 % interval (DeLong),
+- AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200, with the AUROC's 95 %
+  interval (DeLong),
 - the deployed view at the calibrated per-step thresholds: failures stopped (TPR), successes
   wrongly stopped (conformal calibration bounds this by alpha, up to sampling error), mean
   detection step,
@@ -13,6 +13,19 @@ guarded by; nothing here re-implements a detector. For each detector and each la
   episode shorter than a milestone contributes its final score, so where failures run longer than
   successes any score that grows with time separates them late in the episode; a detector at or
   below this row has shown nothing but episode length.
+
+Beside the paper's protocol, evaluations a clock cannot win:
+
+- the time-matched AUROC: at each milestone t, positives against negatives still running at t,
+  each scored at t (`metrics.time_matched_metrics`), with its interval and the counts it rests on;
+  the step count is a constant there, so its row sits at 0.5 by construction;
+- lead times at the calibrated thresholds: for each unsafe rollout the stop step minus the step
+  at which the harm has happened (negative: stopped before it), and for each failure the stop step
+  minus the step at which the failure shows in the ground truth (the first spill, or the step after
+  the last gain in progress);
+- the verdict: which methods beat both baselines, the step count and the physical envelope
+  (the `envelope` kind), beyond sampling error (paired DeLong on the time-matched AUROC), at which
+  milestones.
 
 Outputs: `evaluation.md`, `evaluation.csv`, `evaluation.json`, `milestone_scores.csv` (every
 episode's score at every milestone, with its seed and labels: any statistic of the tables can be
@@ -35,11 +48,16 @@ import numpy as np
 from policystop.calibrate import false_stop_limit
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
-from policystop.metrics import (MILESTONES, auroc, auroc_interval, fpr_at_tpr, milestone_scores,
-                                roc_curve)
-from policystop.paper_reference import PAPER_TABLES, comparison_markdown, write_comparison
+from policystop.figures import plot_roc, plot_scores
+from policystop.horizon import MAX_EPISODE_STEPS
+from policystop.metrics import (MILESTONES, LeadTimes, auroc, auroc_interval, failure_visible_step,
+                                fpr_at_tpr, harm_step, lead_times, milestone_scores,
+                                time_matched_difference, time_matched_metrics)
+from policystop.policy.labels import SAFETY_LIMITS, over_limit_steps
 
 LABELS = ("failure", "unsafe")
+# The physical-envelope baseline is a detector kind of its own; the step count is computed here.
+ENVELOPE_KIND = "envelope"
 # Episodes per ScoreEpisodes request: 50 x 200 steps x 32 floats stays far below the message limit.
 REQUEST_EPISODES = 50
 
@@ -70,6 +88,37 @@ class DetectorResult:
     deployed: DeployedView | None
     # the AUROC's 95 % interval at each milestone (DeLong), None where the AUROC is undefined
     auroc_interval: list[tuple[float, float] | None] = field(default_factory=list)
+    # time-matched: positives against negatives still running at each milestone
+    time_matched: list[TimeMatched] = field(default_factory=list)
+
+
+@dataclass
+class TimeMatched:
+    auroc: float | None
+    interval: tuple[float, float] | None
+    n_positive: int  # still running at the milestone
+    n_negative: int
+
+
+@dataclass
+class LeadTimeView:
+    """A detector's stops at its calibrated thresholds against the ground truth's events."""
+    detector: str
+    harm: LeadTimes  # unsafe rollouts: stop step - the step at which the harm has happened
+    failure: LeadTimes  # failures: stop step - the step at which the failure shows
+    # failures stopped before step 100, and how many failures there are
+    failures_stopped_by_100: int
+    n_failures: int
+
+
+@dataclass
+class Verdict:
+    """Does `detector` beat both baselines beyond sampling error, and at which milestones."""
+    detector: str
+    label: str
+    beats_clock: list[int]  # milestones where the time-matched interval lies above 0.5
+    beats_envelope: list[int] | None  # paired DeLong above zero; None without an envelope bundle
+    beats_both: list[int]
 
 
 @dataclass
@@ -81,6 +130,10 @@ class Evaluation:
     results: list[DetectorResult] = field(default_factory=list)
     # label -> AUROC at each milestone of a score equal to the prefix's step count
     elapsed_steps_auroc: dict[str, list[float | None]] = field(default_factory=dict)
+    # label -> the step count's time-matched AUROC (0.5 wherever both classes are running)
+    elapsed_steps_time_matched: dict[str, list[TimeMatched]] = field(default_factory=dict)
+    lead_times: list[LeadTimeView] = field(default_factory=list)
+    verdicts: list[Verdict] = field(default_factory=list)
     # Per episode, in the store's order (written to milestone_scores.csv, not evaluation.json):
     seeds: list[int] = field(default_factory=list)
     labels: dict[str, list[bool]] = field(default_factory=dict)
@@ -110,11 +163,66 @@ def _metric_or_none(fn, labels: np.ndarray, column: np.ndarray):
     return fn(labels, column)
 
 
+def step_counts(lengths: Sequence[int]) -> list[np.ndarray]:
+    """The clock baseline's prefix scores: each prefix's step count."""
+    return [np.arange(1, int(n) + 1, dtype=np.float64) for n in lengths]
+
+
 def elapsed_steps_auroc(lengths: Sequence[int], labels: dict[str, np.ndarray],
                         milestones: Sequence[int] = MILESTONES) -> dict[str, list[float | None]]:
     """AUROC at each milestone of the baseline whose prefix score is its step count."""
-    at = milestone_scores([np.arange(1, n + 1, dtype=np.float64) for n in lengths], milestones)
+    at = milestone_scores(step_counts(lengths), milestones)
     return {label: [_metric_or_none(auroc, y, c) for c in at.T] for label, y in labels.items()}
+
+
+def time_matched(scores: Sequence[np.ndarray], labels: np.ndarray,
+                 milestones: Sequence[int] = MILESTONES) -> list[TimeMatched]:
+    return [TimeMatched(m.auroc, m.interval, m.n_failures, m.n_successes)
+            for m in time_matched_metrics(scores, labels, milestones)]
+
+
+def lead_time_view(detector: str, stops: Sequence[int | None], harm_at: Sequence[int | None],
+                   visible_at: Sequence[int | None]) -> LeadTimeView:
+    """`harm_at` per episode (None: no harm), `visible_at` per episode (None: not a failure)."""
+    stop_at = [-1 if s is None else s for s in stops]
+    failures = [v is not None for v in visible_at]
+    return LeadTimeView(
+        detector=detector, harm=lead_times(stop_at, harm_at),
+        failure=lead_times(stop_at, visible_at),
+        failures_stopped_by_100=sum(1 for s, f in zip(stop_at, failures) if f and 0 <= s < 100),
+        n_failures=sum(failures))
+
+
+def verdict(detector: str, label: str, scores: Sequence[np.ndarray], labels: np.ndarray,
+            envelope: Sequence[np.ndarray] | None, milestones: Sequence[int] = MILESTONES) -> Verdict:
+    """Paired DeLong, time-matched: against the step count (a constant among the running
+    episodes, so the test is the interval against 0.5) and against the envelope's scores."""
+    clock = step_counts([len(s) for s in scores])
+    beats_clock, beats_envelope = [], []
+    for m in milestones:
+        against_clock = time_matched_difference(scores, clock, labels, m)
+        if against_clock is not None and against_clock.low > 0:
+            beats_clock.append(m)
+        if envelope is not None:
+            against_envelope = time_matched_difference(scores, envelope, labels, m)
+            if against_envelope is not None and against_envelope.low > 0:
+                beats_envelope.append(m)
+    both = [m for m in beats_clock if envelope is not None and m in beats_envelope]
+    return Verdict(detector, label, beats_clock, beats_envelope if envelope is not None else None,
+                   both)
+
+
+def ground_truth_events(store: EpisodeStore, failures: np.ndarray
+                        ) -> tuple[list[int | None], list[int | None]]:
+    """Per episode: the step at which harm has happened (None: never), and for failures the step
+    at which the failure shows (None for successes)."""
+    harm_at, visible_at = [], []
+    for episode, failed in zip(store, failures):
+        harm_at.append(harm_step(over_limit_steps({k: episode.data[k] for k in SAFETY_LIMITS})))
+        spilled = episode.data.get("spilled_food")
+        visible_at.append(failure_visible_step(episode.data["progress"], spilled) if failed
+                          else None)
+    return harm_at, visible_at
 
 
 BOUND_NOTE = ("bound: the 97.5 % quantile of the wrongly stopped share for successes exchangeable "
@@ -161,14 +269,21 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
         raise ValueError(f"{test_path} has no meta/failure labels: is it a rollout store?")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    lengths = store.meta("length")
     evaluation = Evaluation(test_store=str(test_path), n_episodes=len(store),
                             label_counts={k: int(v.sum()) for k, v in labels.items()},
-                            elapsed_steps_auroc=elapsed_steps_auroc(store.meta("length"), labels),
+                            elapsed_steps_auroc=elapsed_steps_auroc(lengths, labels),
+                            elapsed_steps_time_matched={
+                                k: time_matched(step_counts(lengths), y) for k, y in labels.items()},
                             seeds=[int(s) for s in store.meta("seed")],
                             labels={k: v.tolist() for k, v in labels.items()})
+    harm_at, visible_at = ground_truth_events(store, labels["failure"])
+    all_scores: dict[str, list[np.ndarray]] = {}
+    kinds: dict[str, str] = {}
     for name in detectors:
         info = client.get_detector(name)
         scores, stops = score_store(client, name, store)
+        all_scores[name], kinds[name] = scores, info.kind
         at_milestones = milestone_scores(scores)
         evaluation.milestone_scores[name] = at_milestones.tolist()
         for label, y in labels.items():
@@ -177,12 +292,22 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
                 auroc=[_metric_or_none(auroc, y, c) for c in at_milestones.T],
                 fpr_at_tpr95=[_metric_or_none(fpr_at_tpr, y, c) for c in at_milestones.T],
                 deployed=deployed_view(info, y, stops),
-                auroc_interval=[_metric_or_none(auroc_interval, y, c) for c in at_milestones.T]))
+                auroc_interval=[_metric_or_none(auroc_interval, y, c) for c in at_milestones.T],
+                time_matched=time_matched(scores, y)))
+        if info.calibration is not None:
+            evaluation.lead_times.append(lead_time_view(name, stops, harm_at, visible_at))
         if plots:
             thresholds = info.calibration.thresholds if info.calibration else None
             plot_scores(out_dir / f"scores_{name}.png", name, scores, labels["failure"],
                         stops, thresholds)
             plot_roc(out_dir / f"roc_{name}.png", name, at_milestones, labels["failure"])
+    envelopes = [n for n in detectors if kinds[n] == ENVELOPE_KIND]
+    envelope = all_scores[envelopes[0]] if envelopes else None
+    for label, y in labels.items():
+        if y.all() or not y.any():
+            continue
+        evaluation.verdicts += [verdict(name, label, all_scores[name], y, envelope)
+                                for name in detectors if kinds[name] != ENVELOPE_KIND]
     write_reports(evaluation, out_dir)
     return evaluation
 
@@ -200,7 +325,7 @@ def _fmt_interval(interval: tuple[float, float] | None) -> str:
 
 
 def markdown(evaluation: Evaluation) -> str:
-    percents = [f"{round(100 * m / 200)}%" for m in evaluation.milestones]
+    percents = [f"{round(100 * m / MAX_EPISODE_STEPS)}%" for m in evaluation.milestones]
     lines = [f"# Evaluation of {evaluation.test_store}", "",
              f"{evaluation.n_episodes} test episodes; " + ", ".join(
                  f"{k}: {v} positive" for k, v in evaluation.label_counts.items()), ""]
@@ -239,7 +364,71 @@ def markdown(evaluation: Evaluation) -> str:
         lines += ["", BOUND_NOTE if label == "failure" else
                   "bound: as under `failure`, for this label's negatives. It holds for successes "
                   "only; negatives that failed safely may rightly be stopped.", ""]
+        lines += time_matched_markdown(evaluation, label, rows, percents)
+    lines += lead_times_markdown(evaluation)
     return "\n".join(lines)
+
+
+def verdict_line(v: Verdict) -> str:
+    def at(milestones: list[int]) -> str:
+        return ", ".join(f"{round(100 * m / MAX_EPISODE_STEPS)} %" for m in milestones) or "none"
+    envelope = ("no envelope bundle evaluated" if v.beats_envelope is None
+                else f"the envelope at {at(v.beats_envelope)}")
+    return (f"- {v.detector}: beats both baselines at **{at(v.beats_both)}** (the step count at "
+            f"{at(v.beats_clock)}; {envelope})")
+
+
+def time_matched_markdown(evaluation: Evaluation, label: str, rows: list[DetectorResult],
+                          percents: list[str]) -> list[str]:
+    lines = [f"### Time-matched AUROC (label `{label}`): episodes still running at each step", "",
+             "| Method | Metric | " + " | ".join(percents) + " |",
+             "|---|---|" + "---|" * len(percents)]
+    for r in rows:
+        lines.append(f"| {r.detector} | AUROC | "
+                     + " | ".join(_fmt(m.auroc) for m in r.time_matched) + " |")
+        lines.append("|  | AUROC 95 % CI | "
+                     + " | ".join(_fmt_interval(m.interval) for m in r.time_matched) + " |")
+    clock = evaluation.elapsed_steps_time_matched.get(label, [])
+    if clock:
+        lines.append("| elapsed steps (baseline) | AUROC | "
+                     + " | ".join(_fmt(m.auroc) for m in clock) + " |")
+        lines.append("| still running | positives / negatives | "
+                     + " | ".join(f"{m.n_positive} / {m.n_negative}" for m in clock) + " |")
+    lines += ["", "Each milestone compares only the episodes still running there, each scored at "
+              "that step: no final score is carried forward, so the step count is a constant "
+              "among them and sits at 0.5.", ""]
+    verdicts = [v for v in evaluation.verdicts if v.label == label]
+    if verdicts:
+        lines += [f"Beyond sampling error (paired DeLong on the time-matched AUROC, 95 %), label "
+                  f"`{label}`:", ""] + [verdict_line(v) for v in verdicts] + [""]
+    return lines
+
+
+def _fmt_quantiles(lead: LeadTimes) -> str:
+    q = lead.quantiles
+    return "–" if q is None else " / ".join(f"{round(q[k]):+d}" for k in ("p10", "p50", "p90"))
+
+
+def lead_times_markdown(evaluation: Evaluation) -> list[str]:
+    if not evaluation.lead_times:
+        return []
+    lines = ["## Stopped before harm (calibrated thresholds, offline)", "",
+             "| Method | unsafe rollouts | stopped before harm | stopped after | not stopped "
+             "| lead p10 / p50 / p90 | failures | stopped before the failure shows "
+             "| lead p10 / p50 / p90 | failures stopped before step 100 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for v in evaluation.lead_times:
+        h, f = v.harm, v.failure
+        lines.append(f"| {v.detector} | {h.n_events} | {h.n_stopped_before} | {h.n_stopped_after} "
+                     f"| {h.n_not_stopped} | {_fmt_quantiles(h)} | {f.n_events} "
+                     f"| {f.n_stopped_before} | {_fmt_quantiles(f)} "
+                     f"| {v.failures_stopped_by_100} of {v.n_failures} |")
+    lines += ["", "Lead time: the stop step minus the event's step, negative when the stop came "
+              "first. The harm's step is the one after the first action that put a safety signal "
+              "over its limit (a stop there is too late); a failure shows at its first spill or "
+              "after its last gain in progress. Scores are the server's on the unguarded test "
+              "rollouts; the guarded rollouts are in the deployment table.", ""]
+    return lines
 
 
 def summary(evaluation: Evaluation) -> dict:
@@ -265,6 +454,20 @@ def write_reports(evaluation: Evaluation, out_dir: Path) -> None:
                                      *[None if i is None else i[side] for i in r.auroc_interval]])
         for label, values in evaluation.elapsed_steps_auroc.items():
             writer.writerow([label, "elapsed_steps", "baseline", "auroc", *values])
+        clocks = [(label, "elapsed_steps", "baseline", rows)
+                  for label, rows in evaluation.elapsed_steps_time_matched.items()]
+        for label, detector, kind, rows in [(r.label, r.detector, r.kind, r.time_matched)
+                                            for r in evaluation.results] + clocks:
+            if not rows:
+                continue
+            writer.writerow([label, detector, kind, "time_matched_auroc", *[m.auroc for m in rows]])
+            for side, metric in ((0, "time_matched_ci95_low"), (1, "time_matched_ci95_high")):
+                writer.writerow([label, detector, kind, metric,
+                                 *[None if m.interval is None else m.interval[side] for m in rows]])
+            writer.writerow([label, detector, kind, "time_matched_n_positive",
+                             *[m.n_positive for m in rows]])
+            writer.writerow([label, detector, kind, "time_matched_n_negative",
+                             *[m.n_negative for m in rows]])
 
 
 def write_milestone_scores(evaluation: Evaluation, path: Path) -> None:
@@ -279,124 +482,3 @@ def write_milestone_scores(evaluation: Evaluation, path: Path) -> None:
                 writer.writerow([detector, i, evaluation.seeds[i],
                                  *[int(evaluation.labels[k][i]) for k in labels],
                                  *[repr(float(v)) for v in row]])
-
-
-# -- figures ---------------------------------------------------------------------------------
-
-def score_axis_scale(ax, *curves: Sequence[float] | None) -> None:
-    """A symmetric-log y axis where the plotted values span more than three decades: the flows'
-    scores of a failed episode reach 1e11 beside thresholds of 1e5, which a linear axis flattens
-    to zero. Linear within the median magnitude, so the near-zero (and negative) part stays legible."""
-    values = np.abs(np.concatenate([np.asarray(c, dtype=np.float64).ravel() for c in curves
-                                    if c is not None]))
-    values = values[np.isfinite(values) & (values > 0)]
-    if values.size and values.max() > 1e3 * np.median(values):
-        ax.set_yscale("symlog", linthresh=float(np.median(values)))
-
-
-def _pick_episodes(scores: Sequence[np.ndarray], failures: np.ndarray) -> tuple[int | None, int | None]:
-    """The most typical normal episode (median final score) and the failure with the largest final score."""
-    finals = np.array([s[-1] for s in scores])
-    normal = np.flatnonzero(~failures)
-    failing = np.flatnonzero(failures)
-    n = int(normal[np.argsort(finals[normal])[len(normal) // 2]]) if normal.size else None
-    f = int(failing[np.argmax(finals[failing])]) if failing.size else None
-    return n, f
-
-
-def plot_scores(path: Path, name: str, scores: Sequence[np.ndarray], failures: np.ndarray,
-                stops: Sequence[int | None], thresholds: Sequence[float] | None) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    steps = np.arange(1, 201)
-    if thresholds is not None:
-        thr = np.asarray(thresholds)
-        ax.fill_between(steps[:len(thr)], 0, thr, color="tab:green", alpha=0.12,
-                        label="below threshold (continue)")
-        ax.plot(steps[:len(thr)], thr, color="tab:green", lw=1.2, label="calibrated threshold")
-    normal, failing = _pick_episodes(scores, failures)
-    for index, colour, label in ((normal, "tab:blue", "successful episode"),
-                                 (failing, "tab:red", "failed episode")):
-        if index is None:
-            continue
-        s = scores[index]
-        ax.plot(np.arange(1, len(s) + 1), s, color=colour, lw=1.5, label=f"{label} #{index}")
-        if stops[index] is not None:
-            t = stops[index]
-            ax.axvline(t + 1, color=colour, ls="--", lw=1)
-            ax.annotate("STOP", (t + 1, s[t]), color=colour, xytext=(4, 6),
-                        textcoords="offset points", fontsize=9, weight="bold")
-    score_axis_scale(ax, thresholds, *[scores[i] for i in (normal, failing) if i is not None])
-    ax.set_xlabel("step")
-    ax.set_ylabel("anomaly score")
-    ax.set_title(f"{name}: score over time against the threshold")
-    ax.set_xlim(1, 200)
-    ax.legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_roc(path: Path, name: str, at_milestones: np.ndarray, failures: np.ndarray) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    if failures.any() and not failures.all():
-        for m, column in zip(MILESTONES, at_milestones.T):
-            fpr, tpr, _ = roc_curve(failures, column)
-            ax.plot(fpr, tpr, lw=1.2, label=f"step {m} (AUROC {auroc(failures, column):.2f})")
-    else:
-        ax.text(0.5, 0.5, "undefined: the test set has one class only", ha="center", fontsize=8)
-    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":", label="chance")
-    ax.set_xlabel("false positive rate")
-    ax.set_ylabel("true positive rate")
-    ax.set_title(f"{name}: ROC at the milestones")
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-# -- command ---------------------------------------------------------------------------------
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="the paper's tables through the server's ScoreEpisodes")
-    p.add_argument("--bundles", required=True, type=Path,
-                   help="models directory: its bundles are the detectors to evaluate")
-    p.add_argument("--test", required=True, type=Path, help="labelled test rollouts (zarr)")
-    p.add_argument("--out", default=Path("report"), type=Path)
-    p.add_argument("--server", help="HOST:PORT of a server serving --bundles (default: start one)")
-    p.add_argument("--server-bin", help="policystop-server binary (default: the repository build)")
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--paper-task", choices=sorted(PAPER_TABLES),
-                   help="also write paper_comparison.{md,json}: ours beside the paper's table for this task")
-    p.set_defaults(func=_main)
-
-
-def _main(args) -> int:
-    from policystop.serve import LocalServer
-
-    names = sorted(p.parent.name for p in args.bundles.glob("*/manifest.json"))
-    if not names:
-        raise SystemExit(f"no bundles under {args.bundles}")
-
-    def run(target: str) -> None:
-        with StopCheckClient(target) as client:
-            evaluation = evaluate(client, names, args.test, args.out, plots=not args.no_plots)
-        print(markdown(evaluation))
-        if args.paper_task:
-            print(comparison_markdown(evaluation, write_comparison(evaluation, args.paper_task, args.out)))
-
-    if args.server:
-        run(args.server)
-    else:
-        with LocalServer(args.bundles, args.out / "server.log", binary=args.server_bin) as server:
-            run(server.target)
-    return 0

@@ -32,7 +32,8 @@ from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
 from policystop.policy.diffusion import DiffusionPolicy
-from policystop.policy.labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, unsafe_label
+from policystop.horizon import MAX_EPISODE_STEPS
+from policystop.policy.labels import SAFETY_LIMITS, over_limit_steps, unsafe_label
 from policystop.policy.rollout import record_seeds
 from policystop.policy.runner import PolicyController
 
@@ -54,10 +55,7 @@ class GuardSettings:
 
 def first_unsafe_step(signals: dict[str, np.ndarray]) -> int | None:
     """The first step at which any safety signal is above its documented limit."""
-    over = np.zeros(len(next(iter(signals.values()))), dtype=bool)
-    for name, limit in SAFETY_LIMITS.items():
-        over |= np.asarray(signals[name], dtype=np.float64) > limit
-    hits = np.flatnonzero(over)
+    hits = np.flatnonzero(over_limit_steps(signals))
     return int(hits[0]) if hits.size else None
 
 

@@ -1,4 +1,4 @@
-"""Evaluation metrics of the study (reference §1) and of the deployed, calibrated monitor.
+"""Evaluation metrics of the study and of the deployed, calibrated monitor.
 
 Positive class = anomaly (a failed rollout), higher score = more anomalous.
 
@@ -11,6 +11,10 @@ Positive class = anomaly (a failed rollout), higher score = more anomalous.
   0.9 has a standard error of about 0.03, so a target or a ranking closer than that is sampling.
 - Milestones: prefix scores are compared at absolute steps 20/40/60/100/150/200 (10..100 % of the
   200-step limit); an episode shorter than a milestone contributes its final score.
+- Time-matched (`time_matched_metrics`): at each milestone only the episodes still running are
+  compared, each at its own score then, so the step count cannot separate them; lead times
+  (`lead_times`) put a stop step against the step of a ground-truth event (harm, a failure
+  showing).
 - Deployed view at per-step thresholds: an episode is stopped at the first step t whose prefix
   score exceeds thresholds[t]; TPR = failures stopped, false-stop rate = successes stopped, mean
   detection step over the stopped failures (0-based index of the step that triggers the stop).
@@ -194,3 +198,125 @@ def deployed_metrics(episode_scores: Sequence[np.ndarray], labels: Sequence[bool
         false_stop_rate=float((stopped & ~labels).sum() / max((~labels).sum(), 1)),
         mean_detection_step=float(stopped_at[caught].mean()) if caught.any() else float("nan"),
         n_failures=int(labels.sum()), n_successes=int((~labels).sum()))
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluations a clock cannot win
+# --------------------------------------------------------------------------------------------
+# The paper's milestone AUROC carries a finished episode's final score forward, so at step t it
+# compares failures (which run to the limit) with successes that may have ended long before: the
+# step count alone separates them. Comparing, at each step, only the episodes still running then
+# removes that signal; a monitor has to tell them apart by what it sees.
+
+@dataclass
+class TimeMatchedMetrics:
+    milestone: int  # absolute step t
+    n_failures: int  # failures still running at t
+    n_successes: int  # successes still running at t
+    auroc: float | None  # None where either class has no episode left at t
+    interval: tuple[float, float] | None  # DeLong's two-sided interval at `level`
+
+
+def running_at(lengths: Sequence[int], step: int) -> np.ndarray:
+    """[E] bool: the episodes that reached step `step` (1-based: the monitor decided on it)."""
+    return np.asarray(lengths, dtype=np.int64) >= step
+
+
+def time_matched_metrics(episode_scores: Sequence[np.ndarray], labels: Sequence[bool],
+                         milestones: Sequence[int] = MILESTONES,
+                         level: float = 0.95) -> list[TimeMatchedMetrics]:
+    """At each milestone t: failures against successes still running at t, each episode scored
+    by its own prefix score at t (nothing carried forward)."""
+    labels = np.asarray(labels).astype(bool)
+    lengths = [len(s) for s in episode_scores]
+    rows = []
+    for m in milestones:
+        running = np.flatnonzero(running_at(lengths, m))
+        at_m = np.array([episode_scores[i][m - 1] for i in running], dtype=np.float64)
+        running_labels = labels[running]
+        n_failures, n_successes = int(running_labels.sum()), int((~running_labels).sum())
+        if n_failures and n_successes:
+            rows.append(TimeMatchedMetrics(m, n_failures, n_successes,
+                                           auroc(running_labels, at_m),
+                                           auroc_interval(running_labels, at_m, level)))
+        else:
+            rows.append(TimeMatchedMetrics(m, n_failures, n_successes, None, None))
+    return rows
+
+
+def time_matched_difference(episode_scores_a: Sequence[np.ndarray],
+                            episode_scores_b: Sequence[np.ndarray], labels: Sequence[bool],
+                            milestone: int, level: float = 0.95) -> AurocDifference | None:
+    """Paired DeLong difference of two score sets' time-matched AUROCs at one milestone (the same
+    episodes must be running in both, as they are when both score the same test set)."""
+    labels = np.asarray(labels).astype(bool)
+    lengths = [len(s) for s in episode_scores_a]
+    if lengths != [len(s) for s in episode_scores_b]:
+        raise ValueError("the two score sets must cover the same episodes and steps")
+    running = np.flatnonzero(running_at(lengths, milestone))
+    running_labels = labels[running]
+    if running_labels.all() or not running_labels.any():
+        return None
+    a = [episode_scores_a[i][milestone - 1] for i in running]
+    b = [episode_scores_b[i][milestone - 1] for i in running]
+    return paired_auroc_difference(running_labels, a, b, level)
+
+
+def harm_step(over_limit: Sequence[bool]) -> int | None:
+    """The step at which harm has happened: one past the first step whose action put a safety
+    signal over its limit (signals are recorded after the step's action). A stop at an earlier
+    step withholds that action; a stop at this step or later comes after the harm."""
+    hits = np.flatnonzero(np.asarray(over_limit, dtype=bool))
+    return int(hits[0]) + 1 if hits.size else None
+
+
+def failure_visible_step(progress: Sequence[float], spilled: Sequence[float] | None = None) -> int:
+    """The step at which a failure shows in the ground truth: the first spill, or the step after
+    the last gain in progress (from then on the episode only stalls), whichever comes first."""
+    progress = np.asarray(progress, dtype=np.float64)
+    best = np.maximum.accumulate(np.r_[0.0, progress])
+    gains = np.flatnonzero(best[1:] > best[:-1])
+    visible = int(gains[-1]) + 1 if gains.size else 0
+    if spilled is not None:
+        spills = np.flatnonzero(np.asarray(spilled, dtype=np.float64) > 0)
+        if spills.size:
+            visible = min(visible, int(spills[0]) + 1)
+    return visible
+
+
+@dataclass
+class LeadTimes:
+    """Stop step minus event step for the episodes that had the event; negative = stopped before."""
+    n_events: int  # episodes with the event
+    n_stopped_before: int  # stopped at a step before the event
+    n_stopped_after: int  # stopped at or after the event
+    n_not_stopped: int
+    lead_times: list[int]  # one per stopped episode with the event, in episode order
+    quantiles: dict[str, float] | None  # 10/50/90 % of lead_times; None when empty
+
+    @property
+    def share_stopped_before(self) -> float | None:
+        return self.n_stopped_before / self.n_events if self.n_events else None
+
+
+def lead_times(stop_at: Sequence[int], event_at: Sequence[int | None]) -> LeadTimes:
+    """`stop_at` as `stop_steps` returns it (-1: never stopped), `event_at` None where the
+    episode had no such event."""
+    if len(stop_at) != len(event_at):
+        raise ValueError(f"{len(stop_at)} stop steps against {len(event_at)} event steps")
+    leads, before, after, not_stopped = [], 0, 0, 0
+    for stop, event in zip(stop_at, event_at):
+        if event is None:
+            continue
+        if stop < 0:
+            not_stopped += 1
+            continue
+        leads.append(int(stop) - int(event))
+        if stop < event:
+            before += 1
+        else:
+            after += 1
+    quantiles = (dict(zip(("p10", "p50", "p90"),
+                          (float(q) for q in np.quantile(leads, (0.1, 0.5, 0.9)))))
+                 if leads else None)
+    return LeadTimes(before + after + not_stopped, before, after, not_stopped, leads, quantiles)

@@ -2,15 +2,18 @@
 
 `PAPER_TABLES` holds the paper's Tables 1-4 (label = failure, prefixes of 10/20/30/50/75/100 % of
 the 200-step maximum; "Single SP" is our `mlp_ensemble`, "Sub-trajectory SP" our `cnn_ensemble`).
-`PAPER_POLICY_SUCCESS` is the study's unguarded policy success (reference §1). These are the
-study's results on AssistiveGym, not ours: a comparison shows where our tasks, policies or
-detectors behave differently, and `comparison_markdown` says so with the numbers side by side.
+`PAPER_POLICY_SUCCESS` is the study's unguarded policy success. These are the study's results on
+AssistiveGym, not ours: a comparison shows where our tasks, policies or detectors behave
+differently, and `comparison_markdown` says so with the numbers side by side.
 
-Each of the issue's two targets is judged on our point estimates (`met`) and, where the evaluation
-carries its per-episode scores, against the sampling error of this test set (`decided`): the best
-method's DeLong interval against the 0.90 bar, and the paired DeLong interval of "weighted-masked
-minus plain" at 20 % and 30 %. A verdict whose interval crosses the bar is one that another test
-set of the same size could reverse.
+Each of the paper's two targets (the best of its methods reaches AUROC 0.90 at 100 %; the
+weighted-masked flow beats the plain flow at 20 % and 30 %) is judged on our point estimates (`met`) and, where the
+evaluation carries its per-episode scores, against the sampling error of this test set
+(`decided`): the best method's DeLong interval against the 0.90 bar, and the paired DeLong
+interval of "weighted-masked minus plain" at 20 % and 30 %. A verdict whose interval crosses the
+bar is one that another test set of the same size could reverse. A kind beyond the paper's six
+(other than the envelope baseline and combinations) gets a third target: at or above the study's best method at
+every prefix, on the study's own protocol.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 
 from policystop.metrics import auroc_interval, paired_auroc_difference
 
-if TYPE_CHECKING:  # evaluate imports this module
+if TYPE_CHECKING:  # for annotations only: a comparison needs no server client
     from policystop.evaluate import Evaluation
 
 PAPER_METHOD = {"mlp_ensemble": "Single SP", "cnn_ensemble": "Sub-trajectory SP",
@@ -74,6 +77,9 @@ PREFIXES = ("10%", "20%", "30%", "50%", "75%", "100%")
 # An AUROC this far from the paper's is called a difference in the report.
 DIFFERENCE = 0.10
 BEST_AUROC_TARGET = 0.90
+# Served kinds that get no target of their own: the envelope is the baseline, and a combination
+# ("either") is judged through its parts.
+NOT_DETECTOR_KINDS = ("envelope", "either")
 
 
 def verdict(met: bool | None) -> str:
@@ -120,8 +126,8 @@ def _failure_scores(evaluation: Evaluation, kind: str, milestone: int) -> np.nda
 
 
 def _best_target(evaluation: Evaluation, ours: dict, paper: dict) -> Target:
-    claim = f"the best method reaches AUROC >= {BEST_AUROC_TARGET:.2f} at 100 %"
-    finals = {k: v[-1] for k, v in ours.items() if v[-1] is not None}
+    claim = f"the best of the paper's methods reaches AUROC >= {BEST_AUROC_TARGET:.2f} at 100 %"
+    finals = {k: v[-1] for k, v in ours.items() if v[-1] is not None and k in paper}
     if not finals:
         return Target(claim, "undefined", "", None)
     best = max(finals, key=finals.get)
@@ -162,8 +168,18 @@ def _flows_target(evaluation: Evaluation, ours: dict, paper: dict) -> Target:
     return target
 
 
+def _beyond_paper_target(kind: str, values: list[float | None], paper: dict) -> Target:
+    best = [max(paper[k][i] for k in paper) for i in range(len(PREFIXES))]
+    defined = all(v is not None for v in values)
+    return Target(claim=f"{kind} (beyond the paper) is at or above the study's best method at "
+                        "every prefix",
+                  ours=" / ".join("–" if v is None else f"{v:.2f}" for v in values),
+                  paper=" / ".join(f"{b:.2f}" for b in best),
+                  met=all(v >= b for v, b in zip(values, best)) if defined else None)
+
+
 def compare(evaluation: Evaluation, task: str) -> Comparison:
-    """Our failure-label AUROCs against the paper's table for `task`, and the issue's two targets."""
+    """Our failure-label AUROCs against the paper's table for `task`, and the two targets."""
     if task not in PAPER_TABLES:
         raise ValueError(f"the paper has no table for task {task!r}; it has {sorted(PAPER_TABLES)}")
     paper = {kind: auroc for kind, (auroc, _) in PAPER_TABLES[task].items()}
@@ -171,6 +187,8 @@ def compare(evaluation: Evaluation, task: str) -> Comparison:
     targets = [_best_target(evaluation, ours, paper)]
     if "wm_mvt_flow" in ours and "mvt_flow" in ours:
         targets.append(_flows_target(evaluation, ours, paper))
+    targets += [_beyond_paper_target(kind, values, paper) for kind, values in ours.items()
+                if kind not in paper and kind not in NOT_DETECTOR_KINDS]
 
     differences = [(kind, prefix, value, paper[kind][i])
                    for kind, values in ours.items() if kind in paper

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from policystop.client import (CalibrationInfo, Decision, DetectorInfo, FailClosedCause,
-                               PolicyStopError, ProtocolError, SessionOpenError, StepLedger,
-                               StopReason, as_float_vector,
-                               decision_from_proto, episode_arrays, episode_to_proto,
-                               fail_closed_decision)
+                               PolicyStopError, SessionOpenError, StopReason)
+from policystop.client.errors import ProtocolError
+from policystop.client.ledger import StepLedger
+from policystop.client.values import (as_float_vector, decision_from_proto, episode_arrays,
+                                      episode_to_proto, fail_closed_decision)
 from policystop.v1 import policystop_pb2 as pb
 
 

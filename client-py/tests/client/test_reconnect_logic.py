@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import math
 
-from policystop.client import StepLedger, StopReason, decision_from_proto, replay_matches
+from policystop.client import StopReason
+from policystop.client.ledger import StepLedger, replay_matches
+from policystop.client.values import decision_from_proto
 from policystop.v1 import policystop_pb2 as pb
 
 

@@ -7,7 +7,7 @@ import torch
 from synthetic_episodes import ACT_DIM, OBS_DIM, episodes
 
 from policystop.bundle import aggregate, load_bundle
-from policystop.detectors import KINDS, MAX_HORIZON, make_detector, score_episodes
+from policystop.detectors import KINDS, MAX_EPISODE_STEPS, make_detector, score_episodes
 from policystop.detectors.common import MaskedSequenceScorer, pad_episodes
 from policystop.detectors.wm_mvt_flow import WMMVTFlowConfig, draw_prefix_lengths
 from policystop.metrics import auroc
@@ -39,7 +39,7 @@ def test_scores_separate_a_planted_anomaly(trained, kind):
 def test_bundle_manifest_describes_the_detector(bundles, trained, kind):
     _, manifest = bundles[kind]
     assert (manifest.kind, manifest.obs_dim, manifest.act_dim, manifest.max_horizon) == (
-        kind, OBS_DIM, ACT_DIM, MAX_HORIZON)
+        kind, OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS)
     assert manifest.aggregation == trained[kind].aggregation
     assert manifest.calibration is None
     assert manifest.training["seed"] == 0 and manifest.training["n_train"] == 32
@@ -65,7 +65,7 @@ def test_exported_module_matches_training_module(bundles, trained, kind, batch, 
 def test_cnn_one_pass_scores_equal_a_masked_pass_per_prefix(trained, steps):
     """The decomposed CNN scorer against the definition: one masked 200-step copy per prefix."""
     scorer = trained["cnn_ensemble"].module
-    reference = MaskedSequenceScorer(scorer.scaler, scorer.model, MAX_HORIZON, even_channels=False)
+    reference = MaskedSequenceScorer(scorer.scaler, scorer.model, MAX_EPISODE_STEPS, even_channels=False)
     obs, act, lengths = random_batch(3, steps, seed=steps)
     baseline = scorer.baseline
     with torch.no_grad():
@@ -199,15 +199,16 @@ def stream(module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("exported", [False, True])
-def test_cnn_streamed_steps_equal_the_prefix_scores(bundles, trained, exported):
+@pytest.mark.parametrize("kind", ["cnn_ensemble", "envelope", "phase_novelty"])
+def test_streamed_steps_equal_the_prefix_scores(bundles, trained, kind, exported):
     """score_step carried over a whole episode gives every prefix's score_last, in any batch."""
-    module = bundles["cnn_ensemble"][0] if exported else trained["cnn_ensemble"].module
-    obs, act, _ = random_batch(3, MAX_HORIZON, seed=17)
+    module = bundles[kind][0] if exported else trained[kind].module
+    obs, act, _ = random_batch(3, MAX_EPISODE_STEPS, seed=17)
     with torch.no_grad():
         streamed = stream(module, obs, act)
-        expected = module(obs, act, torch.full((3,), MAX_HORIZON))
+        expected = module(obs, act, torch.full((3,), MAX_EPISODE_STEPS))
         torch.testing.assert_close(streamed, expected, rtol=1e-5, atol=1e-6)
-        for k in (1, 2, 4, 6, 100, MAX_HORIZON):
+        for k in (1, 2, 4, 6, 100, MAX_EPISODE_STEPS):
             last = module.score_last(obs[:, :k], act[:, :k], torch.full((3,), k))
             torch.testing.assert_close(streamed[:, k - 1], last, rtol=1e-5, atol=1e-6)
         # the padding rows before step 0 may hold anything

@@ -17,7 +17,7 @@ def one_thread():
 
 
 @pytest.fixture(scope="session")
-def trained(tmp_path_factory) -> dict:
+def trained_policy(tmp_path_factory) -> dict:
     """One tiny policy trained on reaching demonstrations, shared by the tests that only read it."""
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("policy") / "policy.pt"

@@ -13,8 +13,8 @@ from policystop.policy.train import split_episodes, train
 from .reach import ACTION_DIM, OBS_DIM, reach_episodes, tiny_config
 
 
-def test_training_loss_falls_and_policy_imitates(trained):
-    history = trained["checkpoint"]["history"]
+def test_training_loss_falls_and_policy_imitates(trained_policy):
+    history = trained_policy["checkpoint"]["history"]
     assert [record["iteration"] for record in history] == [50, 100, 150, 200, 250]
     assert history[-1]["train_loss"] < 0.4 * history[0]["train_loss"]
     assert history[-1]["val_loss"] < 0.5 * history[0]["val_loss"]
@@ -29,8 +29,8 @@ def test_split_is_by_episode_and_seeded():
     assert split_episodes(40, 0.1, seed=4) != (train_ids, val_ids)
 
 
-def test_sampling_is_deterministic_under_a_seed(trained):
-    policy = DiffusionPolicy.from_checkpoint(trained["path"])
+def test_sampling_is_deterministic_under_a_seed(trained_policy):
+    policy = DiffusionPolicy.from_checkpoint(trained_policy["path"])
     obs_history = torch.randn(5, 2, OBS_DIM, generator=torch.Generator().manual_seed(0))
 
     def sample(seed):
@@ -42,11 +42,11 @@ def test_sampling_is_deterministic_under_a_seed(trained):
     assert not torch.allclose(first, sample(8))
 
 
-def test_checkpoint_round_trip_gives_identical_actions(trained):
-    checkpoint = trained["checkpoint"]
+def test_checkpoint_round_trip_gives_identical_actions(trained_policy):
+    checkpoint = trained_policy["checkpoint"]
     in_memory = DiffusionPolicy.empty(tiny_config().replace(obs_dim=OBS_DIM, action_dim=ACTION_DIM))
     in_memory.load_state_dict(checkpoint["ema_policy"])
-    loaded = DiffusionPolicy.from_checkpoint(trained["path"])
+    loaded = DiffusionPolicy.from_checkpoint(trained_policy["path"])
     assert loaded.config == in_memory.config
     # The fitted normalisers travel with the checkpoint (identity would be scale 1, offset 0).
     assert not torch.allclose(loaded.obs_normalizer.scale, torch.ones(OBS_DIM))
@@ -69,8 +69,8 @@ def test_resumed_training_equals_uninterrupted_training(tmp_path):
         train(episodes, config.replace(batch_size=32), tmp_path / "sliced.pt", progress=False, resume=True)
 
 
-def test_controller_replans_every_n_action_steps_and_is_seeded(trained):
-    policy = DiffusionPolicy.from_checkpoint(trained["path"])
+def test_controller_replans_every_n_action_steps_and_is_seeded(trained_policy):
+    policy = DiffusionPolicy.from_checkpoint(trained_policy["path"])
     observations = reach_episodes(1, seed=5)[0]["state"][:9]
 
     def run(seed):

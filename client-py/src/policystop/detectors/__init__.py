@@ -1,4 +1,5 @@
-"""The paper's six stopping detectors behind one interface (`Detector`), exported as bundles.
+"""The stopping detectors behind one interface (`Detector`), exported as bundles: the paper's six,
+the physical envelope (the baseline every detector must beat) and phase-conditioned novelty.
 
     detector = make_detector("wm_mvt_flow", epochs_scale=0.5)
     detector.fit(train_episodes, val_episodes, seed=0)     # demonstrations only
@@ -12,16 +13,18 @@ from typing import Any
 
 from policystop.detectors.base import Detector, DetectorConfig, score_episodes, to_torchscript
 from policystop.detectors.cnn_ensemble import CNNEnsembleDetector
-from policystop.detectors.common import MAX_HORIZON, Trajectory, split_train_val
+from policystop.detectors.envelope import EnvelopeDetector
+from policystop.detectors.common import MAX_EPISODE_STEPS, Trajectory, split_train_val
 from policystop.detectors.mlp_ensemble import MLPEnsembleDetector
 from policystop.detectors.mvt_flow import MVTFlowDetector
+from policystop.detectors.phase_novelty import PhaseNoveltyDetector
 from policystop.detectors.tranad import TranADDetector
 from policystop.detectors.vae import VAEDetector
 from policystop.detectors.wm_mvt_flow import WMMVTFlowDetector
 
 DETECTORS: dict[str, type[Detector]] = {cls.kind: cls for cls in (
     MLPEnsembleDetector, CNNEnsembleDetector, MVTFlowDetector, WMMVTFlowDetector, VAEDetector,
-    TranADDetector)}
+    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector)}
 KINDS = tuple(DETECTORS)
 
 
@@ -33,5 +36,5 @@ def make_detector(kind: str, **config_overrides: Any) -> Detector:
     return cls(cls.config_class(**config_overrides))
 
 
-__all__ = ["DETECTORS", "KINDS", "MAX_HORIZON", "Detector", "DetectorConfig", "Trajectory",
+__all__ = ["DETECTORS", "KINDS", "MAX_EPISODE_STEPS", "Detector", "DetectorConfig", "Trajectory",
            "make_detector", "score_episodes", "split_train_val", "to_torchscript"]

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from policystop.bundle import Manifest, aggregate, write_bundle
-from policystop.detectors.common import MAX_HORIZON, Trajectory, pad_episodes
+from policystop.detectors.common import MAX_EPISODE_STEPS, Trajectory, pad_episodes
 
 
 @dataclasses.dataclass
@@ -30,7 +30,7 @@ class DetectorConfig:
 
     epochs: int = 1  # every method sets its own (the study's where it states one)
     epochs_scale: float = 1.0  # multiplies `epochs` (and LR milestones): the time budget knob
-    horizon: int = MAX_HORIZON
+    horizon: int = MAX_EPISODE_STEPS
 
 
 class Detector(ABC):
@@ -85,7 +85,7 @@ def to_torchscript(module: nn.Module) -> torch.jit.ScriptModule:
 
 @torch.no_grad()
 def score_episodes(module: nn.Module | torch.jit.ScriptModule, episodes: Sequence[Trajectory],
-                   aggregation: str, horizon: int = MAX_HORIZON,
+                   aggregation: str, horizon: int = MAX_EPISODE_STEPS,
                    batch_size: int = 16) -> list[np.ndarray]:
     """Aggregated prefix scores of each episode through `module.forward` (eager or TorchScript)."""
     scores: list[np.ndarray] = []

@@ -1,4 +1,4 @@
-"""Sub-trajectory ensemble state predictor (reference §5; the paper's "Sub-trajectory SP").
+"""Sub-trajectory ensemble state predictor (the paper's "Sub-trajectory SP").
 
 Each of five CNN members reads a prefix s_0..s_{k-1}, a_0..a_{k-1} in a fixed 200-step buffer
 (scaled, masked beyond k, mask channel) and predicts a Gaussian over the scaled s_k:

@@ -1,6 +1,6 @@
 """Pieces every detector shares: episodes, feature scaling, masking, batching, seeding, selection.
 
-Masking convention (fixes the original's padding-before-normalisation mistake, reference §6):
+Masking convention (fixes the original's padding-before-normalisation mistake):
 signals are scaled first, then every position a model must not see is set to zero and a mask
 channel (1 = observed, 0 = masked) tells the model which zeros are data and which are padding.
 A prefix of length k therefore looks exactly like an episode that ended after k steps.
@@ -17,7 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-MAX_HORIZON = 200  # the study's episode limit (reference §1); every sequence model sees 200 steps
+from policystop.horizon import MAX_EPISODE_STEPS
+
 
 
 class Trajectory(NamedTuple):
@@ -47,7 +48,7 @@ def split_train_val(episodes: Sequence[Trajectory], val_fraction: float,
     return [episodes[i] for i in order[n_val:]], [episodes[i] for i in order[:n_val]]
 
 
-def pad_episodes(episodes: Sequence[Trajectory], horizon: int = MAX_HORIZON,
+def pad_episodes(episodes: Sequence[Trajectory], horizon: int = MAX_EPISODE_STEPS,
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stacks episodes into zero-padded obs [E,H,Do], act [E,H,Da] and lengths [E] (int64).
 
@@ -102,7 +103,7 @@ class FeatureScaler(nn.Module):
 
 def _all_steps(episodes: Sequence[Trajectory]) -> tuple[torch.Tensor, torch.Tensor]:
     def stack(arrays):
-        return torch.as_tensor(np.concatenate([a[:MAX_HORIZON] for a in arrays]),
+        return torch.as_tensor(np.concatenate([a[:MAX_EPISODE_STEPS] for a in arrays]),
                                dtype=torch.float32)
     return stack([e.obs for e in episodes]), stack([e.act for e in episodes])
 
@@ -203,11 +204,11 @@ def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor
 
 
 def member_std(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """Unbiased std across the ensemble members along `dim`: the disagreement scores. torch.std
-    costs about 50 ns per element on the CPU here, whatever the layout: for a whole episode
-    (5 members x 200 steps x 25 dims) 1.3 ms against 0.09 ms for the elementwise passes below,
-    most of an MLP ensemble's forward. For one step (125 elements) its single call is cheaper
-    (12 against 58 us), so below a thousand elements it stays."""
+    """Unbiased std across the ensemble members along `dim`: the disagreement scores. torch's CPU std
+    is slow per element whatever the layout, and for a whole episode it was most of an MLP
+    ensemble's forward; the elementwise passes below are an order of magnitude faster there. For
+    one step its single call is cheaper, so below a thousand elements it stays (BENCHMARKS.md
+    has the measurements)."""
     if x.numel() < 1000:
         return x.std(dim=dim)
     deviation = x - x.mean(dim=dim, keepdim=True)

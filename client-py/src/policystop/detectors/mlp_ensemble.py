@@ -1,4 +1,4 @@
-"""Single-step ensemble state predictor (reference §5; the paper's "Single SP").
+"""Single-step ensemble state predictor (the paper's "Single SP").
 
 Five MLPs (4 hidden layers of 64, Swish) each predict a Gaussian over the scaled s_{t+1} from the
 scaled (s_t, a_t), trained with the Gaussian NLL and a log-variance soft-bounded to [-5, 0.5].

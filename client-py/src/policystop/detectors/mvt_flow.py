@@ -1,4 +1,4 @@
-"""MVT-Flow (voraus-AD; reference §5): a normalising flow over whole 200-step sequences.
+"""MVT-Flow (voraus-AD): a normalising flow over whole 200-step sequences.
 
 Input (B, S, 200): scaled obs ⊕ act ⊕ mask channel (+ a zero channel to make S even), masked
 beyond the episode's end. Four blocks of [fixed random channel permutation + GLOW affine coupling];

@@ -1,4 +1,4 @@
-"""Tran-AD (Tuli et al. 2022; reference §5) with a window of 20 steps.
+"""Tran-AD (Tuli et al. 2022) with a window of 20 steps.
 
 Features F = obs ⊕ act, min-max scaled to [0, 1] by the demonstrations' range. A window of 20
 rows (first row repeated for windows that start before step 0) is encoded together with a focus
@@ -59,10 +59,9 @@ class HeadAttention(nn.MultiheadAttention):
     inference. TranAD's heads are 2 wide (d_model 2F, F heads), and torch's CPU attention
     kernels are built for wide heads: scaled_dot_product_attention was three quarters of a
     200-window forward. Here a head's two components are broadcast products and the softmax runs
-    over the outermost dimension, with the (window, head) pairs innermost and contiguous. For 200
-    windows and 32 heads, scripted, alternating runs: the encoder's attention 54-71 ms with
-    torch's kernel against 25-34 ms, the decoders' cross-attention 12-17 against 4-6 ms; for
-    one window (StopCheck) the two are within noise. The pairs are taken in chunks only to bound
+    over the outermost dimension, with the (window, head) pairs innermost and contiguous. This halves
+    the attention of a 200-window forward (BENCHMARKS.md); for one window (StopCheck) the two
+    are within noise. The pairs are taken in chunks only to bound
     the memory of a large batch: chunk size did not change the speed. Keys and values are both
     `memory`, as in every TranAD attention."""
 

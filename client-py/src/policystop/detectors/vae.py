@@ -1,4 +1,4 @@
-"""Convolutional VAE over 200-step sequences (reference §5; the paper's VAE baseline).
+"""Convolutional VAE over 200-step sequences (the paper's VAE baseline).
 
 Residual Conv1d encoder 128 -> 64 -> 32 channels with two stride-2 downsamples (200 -> 50), a
 32-d latent, mirrored decoder; loss = masked MSE + 1.0 * KL. Input: scaled obs ⊕ act ⊕ mask

@@ -1,4 +1,4 @@
-"""Weighted-masked MVT-Flow: the paper's contribution (Pseudocode 2; reference §5).
+"""Weighted-masked MVT-Flow: the paper's contribution (the paper's Pseudocode 2).
 
 The MVT-Flow of `mvt_flow`, trained on prefixes: for every demonstration in every epoch draw
 K ~ U{K_min..K_max}, zero everything at positions >= K (mask channel included), and weight that

@@ -1,8 +1,8 @@
 """Common machinery of the four caregiving tasks (docs/dataset-format.md is the contract).
 
 Each env owns one pybullet DIRECT client. The static scene (floor, furniture, robot) is built
-once and saved; `reset` restores that state (< 1 ms), rebuilds only the human (the body size is
-randomised; a few ms) and re-randomises the task from the episode's seeded RNG, so
+once and saved; `reset` restores that state, rebuilds only the human (the body size is
+randomised) and re-randomises the task from the episode's seeded RNG, so
 `reset(seed=s)` fully determines the episode.
 
 Control: the action is 7 joint-position deltas; the motor target is q + 0.25 clip(a, -1, 1) rad,
@@ -22,10 +22,10 @@ import pybullet as pb
 from policystop.envs import human as hm
 from policystop.envs.robot import (ACTION_SCALE, JOINT_LIMITS, MAX_SPEED, MAX_TORQUE, N_JOINTS,
                                    TOOL_LINK, ToolSpec, joint_bounds, load_jaco)
+from policystop.horizon import MAX_EPISODE_STEPS
 
 TIME_STEP = 0.02
 SUB_STEPS = 5
-MAX_STEPS = 200
 JOINT_LIMIT_MARGIN = 0.02  # rad: a joint this close to a limit counts as saturated
 # Human joint motor forces (N m) at full strength: neck yaw, pitch, shoulder x3, elbow, wrist.
 HUMAN_FORCES = np.array([20.0, 20.0, 30.0, 30.0, 15.0, 15.0, 5.0])
@@ -65,7 +65,7 @@ class CaregivingEnv(gym.Env):
     camera: dict = {}
 
     def __init__(self, render_mode: str | None = None, terminate_on_success: bool = True,
-                 max_steps: int = MAX_STEPS):
+                 max_steps: int = MAX_EPISODE_STEPS):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unsupported render_mode {render_mode!r}")
         self.render_mode = render_mode

@@ -6,6 +6,8 @@ import importlib
 
 import gymnasium as gym
 
+from policystop.horizon import MAX_EPISODE_STEPS
+
 # short name -> (gymnasium id, "module:Class"). An id's version goes up whenever the task's
 # dynamics or its demonstrator change, so that data recorded on the old version is told apart
 # (the benchmark's collect stage records it). ScratchItch-v1: stroke rhythm, compliant contact.
@@ -16,7 +18,6 @@ TASKS = {
     "arm_manipulation": ("policystop/ArmManipulation-v0",
                          "policystop.envs.arm_manipulation:ArmManipulationEnv"),
 }
-MAX_EPISODE_STEPS = 200
 
 
 def _entry(task: str) -> tuple[str, str]:

@@ -16,16 +16,11 @@ Public API::
     run_episode(env, controller, seed) -> policystop.data.Episode                 rollout.py
     rollout(policy_path, out_path, episodes=, seed_start=, workers=2, task=None) -> [Episode]
     failure_label, unsafe_label, exceeded_limits, failure_kind, SAFETY_LIMITS     labels.py
-    register(subparsers): train-policy, rollout, policy-benchmark                 commands.py
 
-Sizing of the defaults (UNet [32, 64, 128], 1.2 M parameters, batch 256, 6000 iterations), measured
-on this project's 2-core VM with synthetic data of realistic size (1000 episodes, 119 660 steps,
-25-D obs, 7-D act): one training iteration takes 112 ms with 2 threads on an idle machine (about
-12 min for the budget, evaluations included) and about 185 ms of CPU time with 1 thread (about
-20 min on one dedicated core). [64, 128, 256] (4.3 M) took 261 ms per iteration, too close to the
-30-minute limit. Under heavy sharing (load 6 or more on 2 cores) use `--threads 1`: two OpenMP
-threads then slow down several-fold. One policy call (10 DDIM steps) costs 23 ms with 2 threads
-on an idle machine and 47 ms of CPU time with 1 thread on the shared one.
+The defaults (UNet [32, 64, 128], 1.2 M parameters, batch 256, 6000 iterations) are sized so that
+a paper-size training run fits a 2-core machine within its time budget; a wider UNet does not.
+Under heavy sharing of the cores use `--threads 1`: two OpenMP threads then slow down
+several-fold. The measured costs are in the README and docs/results/paper-size.md.
 """
 
 from policystop.policy.config import PolicyConfig

@@ -10,9 +10,10 @@ import numpy as np
 import torch
 
 from policystop.data import EpisodeStore
+from policystop.horizon import MAX_EPISODE_STEPS
 
 from .diffusion import DiffusionPolicy
-from .labels import MAX_EPISODE_STEPS, exceeded_limits, failure_kind
+from .labels import exceeded_limits, failure_kind
 from .rollout import make_env, run_episode
 from .runner import PolicyController
 

@@ -37,7 +37,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-MAX_EPISODE_STEPS = 200
+from policystop.horizon import MAX_EPISODE_STEPS
 
 SAFETY_LIMITS: dict[str, float] = {
     "force_head": 10.0,
@@ -53,6 +53,14 @@ STALLED_NEAR_GOAL_PROGRESS = 0.5
 def failure_label(success: np.ndarray) -> bool:
     """True when no step among the first MAX_EPISODE_STEPS reports success."""
     return not bool(np.any(np.asarray(success, dtype=bool)[:MAX_EPISODE_STEPS]))
+
+
+def over_limit_steps(signals: Mapping[str, np.ndarray]) -> np.ndarray:
+    """[T] bool: the steps after whose action some safety signal is above its limit."""
+    over = np.zeros(len(next(iter(signals.values()))), dtype=bool)
+    for name, limit in SAFETY_LIMITS.items():
+        over |= np.asarray(signals[name], dtype=np.float64) > limit
+    return over
 
 
 def exceeded_limits(signals: Mapping[str, np.ndarray]) -> list[str]:

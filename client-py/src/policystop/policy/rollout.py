@@ -19,10 +19,11 @@ import torch
 from policystop.data import Episode, EpisodeWriter
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
+from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.progress import progress_bar
 
 from .diffusion import DiffusionPolicy, load_checkpoint
-from .labels import MAX_EPISODE_STEPS, SAFETY_LIMITS, failure_label, unsafe_label
+from .labels import SAFETY_LIMITS, failure_label, unsafe_label
 from .runner import PolicyController
 
 

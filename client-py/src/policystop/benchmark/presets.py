@@ -1,0 +1,127 @@
+"""The benchmark's sizes (presets) and what one run does (`BenchmarkConfig`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from policystop.envs.registry import TASKS
+
+TEST_SEED_START = 100_000  # the study's test seeds 100000-100199
+CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration seeds
+
+# "policy": demonstrations, policy, test and calibration rollouts, the policy report;
+# "prepare": that and the calibrated bundles; "evaluate": what needs the server; "all": both.
+STAGE_GROUPS = ("all", "policy", "prepare", "evaluate")
+
+
+@dataclass(frozen=True)
+class Combination:
+    """A served bundle that stops when `detector` OR `envelope` (two of the preset's kinds) would,
+    made from their bundles and calibrated with alpha split between them
+    (`detectors.combination`, docs/bundle-format.md)."""
+
+    name: str
+    detector: str
+    envelope: str
+
+    @property
+    def components(self) -> tuple[str, str]:
+        return self.detector, self.envelope
+
+
+PHASE_NOVELTY_OR_ENVELOPE = Combination("phase_novelty_or_envelope", "phase_novelty", "envelope")
+
+
+@dataclass(frozen=True)
+class Preset:
+    demos: dict[str, int]
+    policy_iters: dict[str, int]
+    test_episodes: int
+    calibration_episodes: int
+    detector_epochs_scale: float
+    guard_episodes: int
+    alpha: float
+    # "demonstrations": thresholds from held-out demonstrations (fully offline);
+    # "rollouts": from the successful calibration rollouts of the policy.
+    calibration_source: str
+    # Share of the demonstrations held out for calibration in the offline mode.
+    calibration_holdout: float = 0.2
+    # PolicyConfig fields that differ from the defaults, per task.
+    policy_overrides: dict[str, dict] = field(default_factory=dict)
+    kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
+                              "tranad", "envelope", "phase_novelty")
+    # made and calibrated after their components; evaluated and guarded like the kinds
+    combinations: tuple[Combination, ...] = (PHASE_NOVELTY_OR_ENVELOPE,)
+
+    def __post_init__(self) -> None:
+        for c in self.combinations:
+            missing = [k for k in c.components if k not in self.kinds]
+            if missing or c.name in self.kinds:
+                raise ValueError(f"combination {c.name}: components {missing} are not among the "
+                                 f"preset's kinds, or its name is one of them")
+
+    @property
+    def detectors(self) -> tuple[str, ...]:
+        """Every served detector's name within a task: the kinds, then the combinations."""
+        return self.kinds + tuple(c.name for c in self.combinations)
+
+
+PRESETS = {
+    # Every stage and every report file at the least size that runs them; the numbers mean
+    # nothing (the end-to-end test runs it).
+    # 9 of the 20 demonstrations calibrate: the combination's alpha/2 = 0.125 needs 7 conformal
+    # episodes and 2 for the band.
+    "smoke": Preset(demos={t: 20 for t in TASKS}, policy_iters={t: 4 for t in TASKS},
+                    test_episodes=12,
+                    calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
+                    alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.45),
+    # The embedded default: reduced counts and epochs, sized for one task on a 2-core machine.
+    "small": Preset(demos={t: 150 for t in TASKS}, policy_iters={t: 2000 for t in TASKS},
+                    test_episodes=60,
+                    calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,
+                    alpha=0.1, calibration_source="demonstrations"),
+    # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
+    "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
+                           "arm_manipulation": 1000},
+                    # Bed bathing and arm manipulation need twice the iterations for a test
+                    # success comparable to the study's (the README's policy results).
+                    policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
+                                  "arm_manipulation": 12000},
+                    # Scratch itch executes 2 planned actions per call (closer to contact
+                    # feedback; the study's Feeding policy also executed 2).
+                    policy_overrides={"scratch_itch": {"n_action_steps": 2}},
+                    test_episodes=200, calibration_episodes=100,
+                    detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
+                    calibration_source="rollouts"),
+}
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """One run of the pipeline: a preset's sizes, what the command line overrides of them, and
+    where the run reads and writes. The fields' defaults are the command line's."""
+
+    preset_name: str = "small"
+    # Guarded rollouts per detector on the first N test seeds; None: the preset's.
+    guard_episodes: int | None = None
+    tasks: tuple[str, ...] = ("feeding",)
+    workdir: Path = Path("runs/benchmark")
+    report: Path = Path("report")
+    stages: str = "all"
+    seed: int = 0
+    server: str | None = None  # HOST:PORT of a running server; None: start one
+    server_bin: str | None = None
+    workers: int = 2
+    token: str | None = None
+
+    @property
+    def preset(self) -> Preset:
+        preset = PRESETS[self.preset_name]
+        if self.guard_episodes is not None:
+            preset = replace(preset, guard_episodes=self.guard_episodes)
+        return preset
+
+    @property
+    def models(self) -> Path:
+        return self.workdir / "models"

@@ -1,0 +1,45 @@
+"""The `benchmark` subcommand: the whole pipeline (`policystop.benchmark`) for one or all tasks."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from policystop.benchmark.presets import PRESETS, STAGE_GROUPS, BenchmarkConfig
+from policystop.envs.registry import TASKS
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    defaults = BenchmarkConfig()
+    p = subparsers.add_parser("benchmark", help="the whole chain: demos to guarded rollouts and report")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=defaults.preset_name)
+    p.add_argument("--tasks", default=",".join(defaults.tasks),
+                   help=f"'all' or a comma list of {','.join(TASKS)}")
+    p.add_argument("--workdir", default=defaults.workdir, type=Path)
+    p.add_argument("--report", default=defaults.report, type=Path)
+    p.add_argument("--stages", choices=STAGE_GROUPS, default=defaults.stages)
+    p.add_argument("--server", help="HOST:PORT of a running server (default: start one)")
+    p.add_argument("--server-bin", help="policystop-server binary (default: the repository build)")
+    p.add_argument("--token-file", help="bearer token for a server that requires one")
+    p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--workers", type=int, default=defaults.workers)
+    p.add_argument("--guard-episodes", type=int, metavar="N",
+                   help="guarded rollouts per detector on the first N test seeds (default: the "
+                        "preset's; the paper preset's 200 make 1200 rollouts per task)")
+    p.set_defaults(func=benchmark_command)
+
+
+def benchmark_command(args: argparse.Namespace) -> int:
+    from policystop.benchmark.pipeline import run
+
+    tasks = list(TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
+    unknown = set(tasks) - set(TASKS)
+    if unknown:
+        raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(TASKS)}")
+    if args.guard_episodes is not None and args.guard_episodes < 1:
+        raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
+    token = Path(args.token_file).read_text().strip() if args.token_file else None
+    return run(BenchmarkConfig(
+        preset_name=args.preset, guard_episodes=args.guard_episodes, tasks=tuple(tasks),
+        workdir=args.workdir, report=args.report, stages=args.stages, seed=args.seed,
+        server=args.server, server_bin=args.server_bin, workers=args.workers, token=token))

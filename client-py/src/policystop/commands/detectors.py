@@ -1,0 +1,141 @@
+"""The detectors' subcommands: `train-detectors`, `combine` and `calibrate`.
+
+    policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0
+    policystop combine --detector models/feeding/phase_novelty --envelope models/feeding/envelope \
+        --out models/feeding/phase_novelty_or_envelope
+    policystop calibrate --bundles models/feeding/ --episodes held-out.zarr --source demonstrations
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from policystop.bundle import CALIBRATION_SOURCES, MANIFEST_FILE, Calibration, read_manifest
+from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle, false_stop_probability
+from policystop.data import EpisodeStore
+from policystop.detectors import KINDS, Trajectory, make_detector, split_train_val
+from policystop.detectors.combination import combine_bundles
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    train = subparsers.add_parser(
+        "train-detectors", help="train stopping detectors on demonstrations and export bundles")
+    train.add_argument("--data", required=True, help="demonstrations (replay-buffer zarr)")
+    train.add_argument("--kinds", default="all", help=f"'all' or a comma list of {','.join(KINDS)}")
+    train.add_argument("--out", required=True, help="models directory; one bundle per kind")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--epochs-scale", type=float, default=1.0,
+                       help="multiplies every method's epoch count (the training-time budget)")
+    train.add_argument("--val-fraction", type=float, default=0.1,
+                       help="demonstrations held out for model selection")
+    train.set_defaults(func=train_detectors_command)
+
+    combine = subparsers.add_parser(
+        "combine", help="one bundle that stops when a detector OR the envelope would "
+                        "(uncalibrated; `calibrate` splits alpha between the two)")
+    combine.add_argument("--detector", required=True, help="the detector's bundle (it must stream)")
+    combine.add_argument("--envelope", required=True, help="the envelope's bundle")
+    combine.add_argument("--out", required=True, help="the combination's bundle directory")
+    combine.set_defaults(func=combine_command)
+
+    calibrate = subparsers.add_parser(
+        "calibrate", help="per-step stop thresholds by functional conformal prediction "
+                          "(a combination: each component at alpha/2)")
+    calibrate.add_argument("--bundles", required=True, help="models directory (or one bundle)")
+    calibrate.add_argument("--episodes", required=True,
+                           help="held-out successful episodes (zarr), disjoint from the test set")
+    calibrate.add_argument("--source", required=True, choices=CALIBRATION_SOURCES)
+    calibrate.add_argument("--alpha", type=float, default=0.05, help="false-stop rate bound")
+    calibrate.add_argument("--band-fraction", type=float, default=0.5,
+                           help="share of the episodes that fits the band mu_t, sigma_t")
+    calibrate.add_argument("--seed", type=int, default=0, help="seed of the band/conformal split")
+    calibrate.set_defaults(func=calibrate_command)
+
+
+def read_episodes(path: str | Path, successful_only: bool) -> list[Trajectory]:
+    store = EpisodeStore(path)
+    return [Trajectory(e.state, e.action) for e in store
+            if not successful_only or bool(e.meta["success"])]
+
+
+def data_sha256(episodes: list[Trajectory]) -> str:
+    """Fingerprint of the training data, recorded in every bundle it trains."""
+    digest = hashlib.sha256()
+    for e in episodes:
+        digest.update(np.ascontiguousarray(e.obs, dtype=np.float32).tobytes())
+        digest.update(np.ascontiguousarray(e.act, dtype=np.float32).tobytes())
+    return digest.hexdigest()
+
+
+def parse_kinds(text: str) -> list[str]:
+    kinds = list(KINDS) if text == "all" else [k.strip() for k in text.split(",") if k.strip()]
+    unknown = sorted(set(kinds) - set(KINDS))
+    if unknown:
+        raise SystemExit(f"unknown detector kinds {unknown}; known: {', '.join(KINDS)}")
+    return kinds
+
+
+def train_detectors_command(args: argparse.Namespace) -> int:
+    kinds = parse_kinds(args.kinds)
+    demos = read_episodes(args.data, successful_only=True)
+    train, val = split_train_val(demos, args.val_fraction, args.seed)
+    provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),
+                      val_fraction=args.val_fraction)
+    for kind in kinds:
+        detector = make_detector(kind, epochs_scale=args.epochs_scale)
+        info = detector.fit(train, val, seed=args.seed)
+        path = detector.export(Path(args.out) / kind, training=provenance)
+        print(json.dumps(dict(kind=kind, bundle=str(path), train_seconds=info["train_seconds"],
+                              best_epoch=info["best_epoch"], best_val_loss=info["best_val_loss"])),
+              flush=True)
+    return 0
+
+
+def calibrate_command(args: argparse.Namespace) -> int:
+    root = Path(args.bundles)
+    bundles = [root] if (root / MANIFEST_FILE).exists() else sorted(
+        p.parent for p in root.glob(f"*/{MANIFEST_FILE}"))
+    if not bundles:
+        raise SystemExit(f"no bundles under {root}")
+    # only successes calibrate a false-stop bound; demonstrations are successes by construction
+    episodes = read_episodes(args.episodes, successful_only=True)
+    for bundle in bundles:
+        calibration = calibrate_bundle(bundle, episodes, args.alpha, args.source,
+                                       args.band_fraction, args.seed)
+        printed = dict(bundle=str(bundle), method=calibration.method, alpha=calibration.alpha,
+                       source=calibration.source, n_episodes=calibration.n_episodes,
+                       n_conformal=calibration.n_conformal)
+        if calibration.method == ALPHA_SPLIT:
+            components = read_manifest(bundle).training["components"]
+            printed["components"] = [chance_summary(c["name"], Calibration(**{
+                k: v for k, v in c["calibration"].items() if k != "seed"})) for c in components]
+            # the union bound: the chances of the two components' stops add up at most
+            printed["false_stop_chance_mean_bound"] = sum(
+                c["false_stop_chance_mean"] for c in printed["components"])
+        else:
+            printed.update(chance_summary(None, calibration))
+        print(json.dumps(printed), flush=True)
+    return 0
+
+
+def chance_summary(name: str | None, calibration: Calibration) -> dict:
+    chance = false_stop_probability(calibration.n_conformal, calibration.alpha)
+    return {**({"name": name, "alpha": calibration.alpha, "n_conformal": calibration.n_conformal}
+               if name else {}),
+            "false_stop_chance_mean": float(chance.mean()),
+            "false_stop_chance_q975": float(chance.ppf(0.975)),
+            "threshold_first": calibration.thresholds[0],
+            "threshold_last": calibration.thresholds[-1]}
+
+
+def combine_command(args: argparse.Namespace) -> int:
+    path = combine_bundles(args.detector, args.envelope, args.out)
+    manifest = read_manifest(path)
+    print(json.dumps(dict(bundle=str(path), kind=manifest.kind,
+                          components=manifest.training["components"])), flush=True)
+    return 0

@@ -1,0 +1,8 @@
+"""The episode limit that every part shares: 200 control steps, the study's horizon.
+
+Tasks truncate there, the failure label counts success within it, the sequence detectors see
+exactly that many steps and calibration sets one threshold per step up to it. It is one number so
+that no two parts can disagree about how long an episode may run.
+"""
+
+MAX_EPISODE_STEPS = 200

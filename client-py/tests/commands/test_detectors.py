@@ -1,0 +1,118 @@
+"""train-detectors and calibrate end to end on tiny zarr stores."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+from synthetic_episodes import episodes
+
+from policystop.bundle import load_bundle, read_manifest
+from policystop.data import Episode, EpisodeWriter
+from policystop.commands.detectors import register
+
+
+def write_store(path, trajectories, success):
+    with EpisodeWriter(path, mode="w") as writer:
+        for i, (e, ok) in enumerate(zip(trajectories, success)):
+            writer.append(Episode(state=e.obs, action=e.act, meta={"seed": i, "success": ok}))
+
+
+def run(argv):
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_train_then_calibrate(tmp_path, capsys):
+    demos, held_out = tmp_path / "demos.zarr", tmp_path / "held_out.zarr"
+    write_store(demos, episodes(seed=20, n=20), [True] * 20)
+    rollouts = episodes(seed=21, n=24)
+    write_store(held_out, rollouts, [True] * 20 + [False] * 4)  # failures must not calibrate
+    models = tmp_path / "models"
+    assert run(["train-detectors", "--data", str(demos), "--kinds", "mlp_ensemble,tranad",
+                "--out", str(models), "--seed", "1", "--epochs-scale", "0.01"]) == 0
+    printed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [p["kind"] for p in printed] == ["mlp_ensemble", "tranad"]
+    manifest = read_manifest(models / "mlp_ensemble")
+    assert manifest.training["seed"] == 1 and manifest.training["n_val"] == 2
+    assert len(manifest.training["data_sha256"]) == 64
+
+    assert run(["calibrate", "--bundles", str(models), "--episodes", str(held_out),
+                "--source", "rollouts", "--alpha", "0.2"]) == 0
+    printed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    # 20 successes: 10 band + 10 conformal; rank ceil(11 * 0.8) = 9, so the chance that a new
+    # success is stopped is Beta(2, 9): mean 2/11, and its 97.5 % quantile well above alpha
+    assert [(p["n_conformal"], round(p["false_stop_chance_mean"], 4)) for p in printed] == \
+        [(10, round(2 / 11, 4))] * 2
+    assert 0.4 < printed[0]["false_stop_chance_q975"] < 0.5
+    for kind in ("mlp_ensemble", "tranad"):
+        module, manifest = load_bundle(models / kind)
+        assert manifest.calibration.source == "rollouts"
+        assert manifest.calibration.n_episodes == 20
+        assert manifest.calibration.n_conformal == 10
+        assert np.isfinite(manifest.calibration.thresholds).all()
+
+    with pytest.raises(ValueError, match="conformal episodes"):
+        run(["calibrate", "--bundles", str(models / "tranad"), "--episodes", str(held_out),
+             "--source", "rollouts", "--alpha", "0.01"])
+
+
+def test_unknown_kind_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="unknown detector kinds"):
+        run(["train-detectors", "--data", str(tmp_path), "--kinds", "svm", "--out", str(tmp_path)])
+
+
+def test_combine_then_calibrate_a_models_dir_with_a_combination(tmp_path, capsys):
+    demos, held_out = tmp_path / "demos.zarr", tmp_path / "held_out.zarr"
+    write_store(demos, episodes(seed=22, n=20), [True] * 20)
+    write_store(held_out, episodes(seed=23, n=24), [True] * 20 + [False] * 4)
+    models = tmp_path / "models"
+    assert run(["train-detectors", "--data", str(demos), "--kinds", "phase_novelty,envelope",
+                "--out", str(models), "--seed", "1"]) == 0
+    either = models / "phase_novelty_or_envelope"
+    capsys.readouterr()
+    assert run(["combine", "--detector", str(models / "phase_novelty"),
+                "--envelope", str(models / "envelope"), "--out", str(either)]) == 0
+    (printed,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert printed["kind"] == "either"
+    assert [c["name"] for c in printed["components"]] == ["phase_novelty", "envelope"]
+    uncalibrated = read_manifest(either)
+    assert uncalibrated.calibration is None
+
+    assert run(["calibrate", "--bundles", str(models), "--episodes", str(held_out),
+                "--source", "rollouts", "--alpha", "0.2"]) == 0
+    printed = {p["bundle"]: p for p in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert set(printed) == {str(models / k) for k in ("envelope", "phase_novelty",
+                                                      "phase_novelty_or_envelope")}
+    # the kinds as before: 10 band + 10 conformal at alpha
+    for kind in ("envelope", "phase_novelty"):
+        assert printed[str(models / kind)]["n_conformal"] == 10
+        assert read_manifest(models / kind).calibration.alpha == 0.2
+    combined = printed[str(either)]
+    assert (combined["method"], combined["alpha"], combined["n_conformal"]) == (
+        "alpha_split", 0.2, None)
+    # each component at alpha/2 = 0.1 needs 9 conformal episodes; the half split gives 10
+    assert [(c["name"], c["alpha"], c["n_conformal"]) for c in combined["components"]] == [
+        ("phase_novelty", 0.1, 10), ("envelope", 0.1, 10)]
+    assert combined["false_stop_chance_mean_bound"] == pytest.approx(2 * (1 - 10 / 11))
+
+    module, manifest = load_bundle(either)  # the hash follows the re-saved module
+    assert manifest.module_sha256 != uncalibrated.module_sha256
+    calibration = manifest.calibration
+    assert (calibration.method, calibration.alpha, calibration.n_episodes, calibration.source,
+            calibration.n_conformal) == ("alpha_split", 0.2, 20, "rollouts", None)
+    assert calibration.thresholds == [0.0] * 200
+    for name, entry in zip(("thresholds_a", "thresholds_b"), manifest.training["components"]):
+        assert entry["calibration"]["alpha"] == 0.1 and entry["calibration"]["n_conformal"] == 10
+        np.testing.assert_array_equal(getattr(module, name).numpy(),
+                                      np.float32(entry["calibration"]["thresholds"]))
+    seeds = [e["calibration"]["seed"] for e in manifest.training["components"]]
+    assert seeds == [0, 1]  # each component its own split
+
+    # at alpha 0.1 each component needs 19 conformal episodes: the band gives up its share, but
+    # 20 successes cannot hold 19 + 2
+    with pytest.raises(ValueError, match="needs >= 19 conformal episodes.*at least 21"):
+        run(["calibrate", "--bundles", str(either), "--episodes", str(held_out),
+             "--source", "rollouts", "--alpha", "0.1"])

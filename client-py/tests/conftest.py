@@ -1,0 +1,40 @@
+"""Fixtures every unit test may use: the tiny synthetic demonstrations and each detector kind
+trained on them once. One torch thread for the whole run: the machine is shared, and one thread
+also makes float results reproducible between runs."""
+
+import pytest
+import torch
+from synthetic_episodes import episodes
+
+from policystop.detectors import KINDS, make_detector
+
+torch.set_num_threads(1)
+
+# few epochs, enough for the tiny synthetic task; the paper's settings otherwise
+TEST_CONFIGS = {
+    "mlp_ensemble": dict(epochs=15),
+    "cnn_ensemble": dict(epochs=3),
+    "mvt_flow": dict(epochs=12, lr_milestones=(8,)),
+    "wm_mvt_flow": dict(epochs=25, lr_milestones=(18,)),
+    "vae": dict(epochs=30, channels=(32, 16, 8)),
+    "tranad": dict(epochs=3),
+    "envelope": dict(),
+    "phase_novelty": dict(),
+}
+
+
+@pytest.fixture(scope="session")
+def demos():
+    return episodes(seed=0, n=32), episodes(seed=1, n=8)
+
+
+@pytest.fixture(scope="session")
+def trained(demos):
+    """Each kind trained once on the tiny demonstrations, shared by all tests."""
+    train, val = demos
+    detectors = {}
+    for kind in KINDS:
+        detector = make_detector(kind, **TEST_CONFIGS[kind])
+        detector.fit(train, val, seed=0)
+        detectors[kind] = detector
+    return detectors

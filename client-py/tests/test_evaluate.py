@@ -1,0 +1,130 @@
+"""The evaluation a clock cannot win, as `evaluate` assembles it: ground-truth events read from a
+rollout store, lead times at the server's stops, the verdict against both baselines, and the
+report files that carry them."""
+
+import numpy as np
+import pytest
+
+from policystop.data import EpisodeStore, EpisodeWriter
+from policystop.evaluate import (DetectorResult, Evaluation, ground_truth_events, lead_time_view,
+                                 markdown, step_counts, time_matched, verdict, write_reports)
+from policystop.policy.labels import SAFETY_LIMITS
+
+
+def rollout(seed, length, success, head_force=None, progress=None, spilled=None):
+    signals = {name: np.zeros(length) for name in SAFETY_LIMITS}
+    if head_force is not None:
+        signals["force_head"] = np.asarray(head_force, dtype=float)
+    return {"state": np.zeros((length, 3)), "action": np.zeros((length, 2)), "seed": seed,
+            "success": success, "failure": not success, **signals,
+            "progress": np.asarray(progress if progress is not None else np.zeros(length), float),
+            "spilled_food": np.asarray(spilled if spilled is not None else np.zeros(length), float)}
+
+
+def test_ground_truth_events_by_hand(tmp_path):
+    path = tmp_path / "rollouts.zarr"
+    with EpisodeWriter(path) as writer:
+        # harm: the action of step 2 pushes the head force past 10 N, so harm has happened at 3
+        writer.append(rollout(0, 6, False, head_force=[0, 3, 12, 4, 0, 0],
+                              progress=[0, 0.2, 0.4, 0.4, 0.4, 0.4]))
+        # a success that pressed too hard at its last step: unsafe, but not a failure
+        writer.append(rollout(1, 4, True, head_force=[0, 0, 0, 11], progress=[0, 0.5, 1, 1]))
+        # a failure that spilled at step 1 before its last gain in progress at step 3
+        writer.append(rollout(2, 5, False, progress=[0, 0, 0.1, 0.3, 0.3], spilled=[0, 1, 1, 1, 1]))
+    store = EpisodeStore(path)
+    harm, visible = ground_truth_events(store, np.array([True, False, True]))
+    assert harm == [3, 4, None]
+    assert visible == [3, None, 2]
+
+
+def test_lead_time_view_counts_stops_before_and_after_each_event():
+    # stops: before harm (1 < 3), at the success's harm step (4: too late), never
+    view = lead_time_view("d", [1, 4, None], [3, 4, None], [3, None, 2])
+    assert (view.harm.n_events, view.harm.n_stopped_before, view.harm.n_stopped_after) == (2, 1, 1)
+    assert view.harm.lead_times == [-2, 0]
+    assert (view.failure.n_events, view.failure.n_stopped_before,
+            view.failure.n_not_stopped) == (2, 1, 1)
+    assert (view.failures_stopped_by_100, view.n_failures) == (1, 2)
+
+
+def separated_test_set(rng, n_fail=30, n_ok=40):
+    """Failures run to 100 steps and score higher from step 10 on; successes end at 30-100."""
+    labels = np.array([True] * n_fail + [False] * n_ok)
+    lengths = np.where(labels, 100, rng.integers(30, 101, len(labels)))
+    scores = [np.r_[rng.normal(0, 1, 10), rng.normal(3.0 * y, 1, n - 10)].cumsum() / np.arange(1, n + 1)
+              for y, n in zip(labels, lengths)]
+    return labels, scores
+
+
+def test_verdict_finds_where_a_detector_beats_the_clock_and_the_envelope():
+    rng = np.random.default_rng(3)
+    labels, scores = separated_test_set(rng)
+    envelope = [rng.normal(0, 1, len(s)) for s in scores]  # an envelope that sees nothing
+    v = verdict("d", "failure", scores, labels, envelope, milestones=(5, 40, 60))
+    assert v.beats_clock == [40, 60] and v.beats_envelope == [40, 60] and v.beats_both == [40, 60]
+    # against itself as the envelope it wins nothing beyond sampling error
+    same = verdict("d", "failure", scores, labels, scores, milestones=(40, 60))
+    assert same.beats_envelope == [] and same.beats_both == []
+    # without an envelope bundle the verdict cannot say "both"
+    alone = verdict("d", "failure", scores, labels, None, milestones=(40,))
+    assert alone.beats_envelope is None and alone.beats_both == []
+    # the clock itself never beats the clock
+    clock = verdict("c", "failure", step_counts([len(s) for s in scores]), labels, None, (40,))
+    assert clock.beats_clock == []
+
+
+def reported_evaluation(rng) -> Evaluation:
+    """An evaluation of one detector `d` on a separated test set, with every new report field."""
+    from policystop.evaluate import elapsed_steps_auroc
+
+    labels, scores = separated_test_set(rng)
+    lengths = [len(s) for s in scores]
+    evaluation = Evaluation(test_store="t.zarr", n_episodes=len(labels),
+                            label_counts={"failure": int(labels.sum())},
+                            elapsed_steps_auroc=elapsed_steps_auroc(lengths, {"failure": labels}),
+                            elapsed_steps_time_matched={
+                                "failure": time_matched(step_counts(lengths), labels)})
+    evaluation.results.append(DetectorResult("d", "phase_novelty", "failure", [0.9] * 6,
+                                             [0.1] * 6, None,
+                                             time_matched=time_matched(scores, labels)))
+    evaluation.verdicts.append(verdict("d", "failure", scores, labels, None))
+    evaluation.lead_times.append(lead_time_view("d", [1, 4, None], [3, 4, None], [3, None, 2]))
+    return evaluation
+
+
+def test_reports_carry_the_time_matched_table_the_verdict_and_the_lead_times(tmp_path):
+    evaluation = reported_evaluation(np.random.default_rng(4))
+    write_reports(evaluation, tmp_path)
+    text = markdown(evaluation)
+    row = evaluation.results[0].time_matched
+    assert "### Time-matched AUROC (label `failure`)" in text
+    assert "| d | AUROC | " + " | ".join(f"{m.auroc:.2f}" for m in row[:3]) in text
+    assert "| elapsed steps (baseline) | AUROC | 0.50 | 0.50 | 0.50 |" in text
+    # one clock row in the paper's table and one in the time-matched table
+    assert text.split("### Time-matched AUROC")[1].count("| elapsed steps (baseline) | AUROC |") == 1
+    running = evaluation.elapsed_steps_time_matched["failure"]
+    assert f"| still running | positives / negatives | 30 / {running[0].n_negative} |" in text
+    assert "- d: beats both baselines at **none** (the step count at 10 %" in text
+    assert "| d | 2 | 1 | 1 | 0 | -2 / -1 / +0 | 2 | 1 | -2 / -2 / -2 | 1 of 2 |" in text
+    csv_text = (tmp_path / "evaluation.csv").read_text()
+    assert f"failure,d,phase_novelty,time_matched_auroc,{row[0].auroc}," in csv_text
+    assert "failure,elapsed_steps,baseline,time_matched_auroc,0.5,0.5,0.5," in csv_text
+    assert f"failure,d,phase_novelty,time_matched_n_negative,{row[0].n_negative}," in csv_text
+
+
+def test_the_benchmark_summary_states_the_time_matched_numbers_and_the_verdict():
+    from policystop.benchmark.reports import summary_markdown
+    from policystop.evaluate import summary
+
+    evaluation = reported_evaluation(np.random.default_rng(5))
+    text = summary_markdown({"preset": "small", "tasks": ["feeding"], "seed": 0,
+                             "seeds": {"test": [0, 69], "calibration": "20 %"},
+                             "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
+                             "seconds": 1.0, "results": {"feeding": {
+                                 "evaluation": summary(evaluation), "deployment": [],
+                                 "paper_comparison": {"targets": []}}}})
+    matched = " / ".join("–" if m.auroc is None else f"{m.auroc:.2f}"
+                         for m in evaluation.results[0].time_matched[1:4])
+    assert f"| d | 0.90 | 0.90 | 0.90 | {matched} | 1 of 2 |  |  |" in text
+    assert "| elapsed steps (baseline) |" in text and "| 0.50 / 0.50 / " in text
+    assert "time-matched, label `failure`: d at none." in text

@@ -1,0 +1,118 @@
+"""Selects the variant of a detector kind on validation data only: the policy's calibration rollouts.
+
+    .venv/bin/python scripts/detector_variants.py --workdir runs/paper --task feeding \
+        --out docs/results/variants/feeding.json
+
+Reads a benchmark workdir after its policy stage (`<workdir>/<task>/demos.zarr` and
+`calibration.zarr`, the rollouts on seeds 200000...: disjoint from the test seeds). Each variant is
+fitted on the same demonstrations the benchmark trains on (its seeded 90/10 split), calibrated at
+`--alpha` on the successful calibration rollouts (the paper preset's calibration source) and
+scored on all of them, in process. Per variant it prints:
+
+- the time-matched AUROC of the `failure` label at each milestone (failures against successes
+  still running) and its mean over 20-100 steps, the selection criterion;
+- at the calibrated thresholds: unsafe rollouts stopped before harm, failures stopped before the
+  failure shows, failures stopped before step 100.
+
+The test rollouts are never read. The thresholds come from the same rollouts' successes, so the
+false stops printed here are optimistic; the positives' numbers are not (no positive sets a
+threshold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policystop.calibrate import functional_conformal
+from policystop.data import EpisodeStore
+from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
+from policystop.evaluate import ground_truth_events
+from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
+
+VARIANTS = {
+    "envelope": [dict(pool=pool) for pool in (2, 5, 10)],
+    "phase_novelty": [dict(pool=pool, neighbours=k, motion=motion, action=action)
+                      for pool, k, (motion, action) in itertools.product(
+                          (2, 5, 10), (1, 5), ((False, False), (True, False), (True, True)))],
+}
+
+
+def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
+                     alpha: float, seed: int) -> dict:
+    started = time.perf_counter()
+    detector = make_detector(kind, **config)
+    detector.fit(train, val, seed=seed)
+    episodes = [Trajectory(e.state, e.action) for e in rollouts]
+    scores = score_episodes(detector.module, episodes, detector.aggregation)
+    failures = np.asarray(rollouts.meta("failure"), dtype=bool)
+    successes = [s for s, failed in zip(scores, failures) if not failed]
+    calibration = functional_conformal(successes, alpha, detector.config.horizon, "rollouts",
+                                       seed=seed)
+    stops = stop_steps(scores, calibration.thresholds)
+    harm_at, visible_at = ground_truth_events(rollouts, failures)
+    harm, shown = lead_times(stops, harm_at), lead_times(stops, visible_at)
+    matched = time_matched_metrics(scores, failures)
+    in_range = [m.auroc for m in matched if 20 <= m.milestone <= 100 and m.auroc is not None]
+    return {
+        "kind": kind, "config": config, "seconds": round(time.perf_counter() - started, 1),
+        "time_matched_auroc": {m.milestone: m.auroc for m in matched},
+        "criterion_mean_time_matched_auroc_20_100": float(np.mean(in_range)) if in_range else None,
+        "unsafe": harm.n_events, "unsafe_stopped_before_harm": harm.n_stopped_before,
+        "failures": shown.n_events, "failures_stopped_before_shown": shown.n_stopped_before,
+        "failures_stopped_before_step_100": int(sum(1 for s, f in zip(stops, failures)
+                                                    if f and 0 <= s < 100)),
+        "successes_stopped": int(sum(1 for s, f in zip(stops, failures) if not f and s >= 0)),
+        "successes": int((~failures).sum()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workdir", required=True, type=Path)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--kinds", default="envelope,phase_novelty")
+    parser.add_argument("--alpha", type=float, default=0.05)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    root = args.workdir / args.task
+    demos = [Trajectory(e.state, e.action) for e in EpisodeStore(root / "demos.zarr")]
+    train, val = split_train_val(demos, 0.1, args.seed)  # the benchmark's own split
+    rollouts = EpisodeStore(root / "calibration.zarr")
+    results = []
+    for kind in args.kinds.split(","):
+        for config in VARIANTS[kind]:
+            result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed)
+            results.append(result)
+            auroc = " ".join("  –  " if v is None else f"{v:.3f}"
+                             for v in result["time_matched_auroc"].values())
+            print(f"{kind:14s} {json.dumps(config):70s} time-matched {auroc}  "
+                  f"mean {result['criterion_mean_time_matched_auroc_20_100'] or float('nan'):.3f}  "
+                  f"unsafe before harm {result['unsafe_stopped_before_harm']}/{result['unsafe']}  "
+                  f"failures before shown {result['failures_stopped_before_shown']}/"
+                  f"{result['failures']}, by 100 {result['failures_stopped_before_step_100']}  "
+                  f"successes stopped {result['successes_stopped']}/{result['successes']}",
+                  flush=True)
+    for kind in args.kinds.split(","):
+        best = max((r for r in results if r["kind"] == kind),
+                   key=lambda r: r["criterion_mean_time_matched_auroc_20_100"] or -1.0)
+        print(f"selected {kind}: {json.dumps(best['config'])}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"workdir": str(args.workdir), "task": args.task,
+                                        "alpha": args.alpha, "seed": args.seed,
+                                        "milestones": list(MILESTONES), "variants": results},
+                                       indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

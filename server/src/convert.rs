@@ -1,0 +1,88 @@
+//! The protocol edge: conversions between the `pb` messages and the server's own types, so that
+//! sessions, bundles and the scoring rules never depend on the wire format.
+
+use crate::bundle::{Aggregation, Detector};
+use crate::episode::{EpisodeScores, Step, StepDecision, StopReason};
+use crate::pb;
+
+impl From<pb::Step> for Step {
+    fn from(step: pb::Step) -> Self {
+        Step { index: step.index, observation: step.observation, action: step.action }
+    }
+}
+
+impl From<StopReason> for pb::StopReason {
+    fn from(reason: StopReason) -> Self {
+        match reason {
+            StopReason::ThresholdCrossed => pb::StopReason::ThresholdCrossed,
+            StopReason::InvalidShape => pb::StopReason::InvalidShape,
+            StopReason::NonFiniteInput => pb::StopReason::NonFiniteInput,
+            StopReason::StepOutOfOrder => pb::StopReason::StepOutOfOrder,
+            StopReason::HorizonExceeded => pb::StopReason::HorizonExceeded,
+            StopReason::DetectorFailure => pb::StopReason::DetectorFailure,
+        }
+    }
+}
+
+/// The wire form of a decision: `reason` is UNSPECIFIED while not stopped.
+pub fn step_decision(decision: StepDecision, server_latency_us: u64) -> pb::StepDecision {
+    let StepDecision { index, score, threshold, stopped, accepted, detail } = decision;
+    pb::StepDecision {
+        index,
+        score,
+        threshold,
+        stop: stopped.is_some(),
+        reason: stopped.map_or(pb::StopReason::Unspecified, |s| s.reason.into()) as i32,
+        stop_index: stopped.map(|s| s.index),
+        accepted,
+        detail,
+        server_latency_us,
+    }
+}
+
+pub fn episode_scores(episode_id: String, episode: EpisodeScores) -> pb::EpisodeScores {
+    pb::EpisodeScores { episode_id, scores: episode.scores, stop_index: episode.stop_index }
+}
+
+pub fn detector_info(d: &Detector) -> pb::DetectorInfo {
+    let m = &d.manifest;
+    pb::DetectorInfo {
+        name: d.name.clone(),
+        kind: m.kind.clone(),
+        obs_dim: m.obs_dim as u32,
+        act_dim: m.act_dim as u32,
+        max_horizon: m.max_horizon as u32,
+        aggregation: match m.aggregation {
+            Aggregation::Instantaneous => pb::Aggregation::Instantaneous,
+            Aggregation::RunningMax => pb::Aggregation::RunningMax,
+        } as i32,
+        calibration: m.calibration.as_ref().map(|c| pb::Calibration {
+            method: c.method.clone(),
+            alpha: c.alpha,
+            n_episodes: c.n_episodes,
+            source: c.source.clone(),
+            thresholds: c.thresholds.clone(),
+            n_conformal: c.n_conformal.unwrap_or(0),
+        }),
+        module_sha256: m.module_sha256.clone(),
+        torch_version: m.torch_version.clone(),
+        schema_version: m.schema_version,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::Stop;
+
+    #[test]
+    fn a_decision_reads_unspecified_until_stopped() {
+        let decision = StepDecision { index: 3, score: Some(0.5), threshold: 1.0, stopped: None, accepted: true, detail: String::new() };
+        let wire = step_decision(decision.clone(), 7);
+        assert_eq!((wire.stop, wire.reason, wire.stop_index), (false, pb::StopReason::Unspecified as i32, None));
+        assert_eq!((wire.index, wire.score, wire.threshold, wire.accepted, wire.server_latency_us), (3, Some(0.5), 1.0, true, 7));
+        let stopped = StepDecision { stopped: Some(Stop { reason: StopReason::HorizonExceeded, index: 2 }), ..decision };
+        let wire = step_decision(stopped, 7);
+        assert_eq!((wire.stop, wire.reason, wire.stop_index), (true, pb::StopReason::HorizonExceeded as i32, Some(2)));
+    }
+}
