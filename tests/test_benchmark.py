@@ -8,12 +8,14 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from tests.servers import SERVER_BIN
 
 from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import false_stop_limit
+from policystop.data import EpisodeStore
 
 KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope and phase-conditioned novelty
 DETECTORS = PRESETS["smoke"].detectors  # the kinds, then the combination
@@ -67,6 +69,10 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
     assert comparison["task"] == "feeding" and comparison["paper_test_success"] == 0.83
     assert comparison["test_success"] == 1 - evaluation["label_counts"]["failure"] / 12
     deployment = summary["results"]["feeding"]["deployment"]
+    # the guard runs the test store's first 3 seeds; their unguarded labels decide what counts
+    test_store = EpisodeStore(workdir / "feeding" / "test.zarr")
+    unguarded_failure = np.asarray(test_store.meta("failure"), bool)[:3]
+    unguarded_unsafe = np.asarray(test_store.meta("unsafe"), bool)[:3]
     assert [d["episodes"] for d in deployment] == [3] * len(DETECTORS)
     for d in deployment:
         assert abs(d["success"] + d["failure"] + d["stopped"] - 1.0) < 1e-9
@@ -83,11 +89,13 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
             assert all(c["calibration"]["alpha"] == calibration["alpha"] / 2 for c in parts)
         else:
             assert 1 <= calibration["n_conformal"] < calibration["n_episodes"]
-        # the false-stop limit comes from the served calibration, on the successes guarded
+        # the false-stop limit comes from the served calibration, on the safe successes guarded
         assert d["detector"] == f"feeding-{kind}"
-        assert d["unguarded_successes"] == round(3 * d["unguarded_success"])
-        assert d["successes_lost_limit"] == false_stop_limit(
-            calibration["alpha"], d["unguarded_successes"], calibration.get("n_conformal"))
+        assert d["unguarded_failures"] == int(unguarded_failure.sum())
+        assert d["unguarded_safe_successes"] == int((~unguarded_failure & ~unguarded_unsafe).sum())
+        assert 0 <= d["failures_stopped_early"] <= d["unguarded_failures"]
+        assert d["safe_successes_lost_limit"] == false_stop_limit(
+            calibration["alpha"], d["unguarded_safe_successes"], calibration.get("n_conformal"))
 
     second = run_benchmark(workdir, report)
     assert second.returncode == 0, second.stderr[-4000:]

@@ -124,14 +124,16 @@ def test_deployed_view_bound_counts_the_conformal_sample():
                                       n_conformal)
         return DetectorInfo("d", "tranad", 25, 7, 200, "running_max", calibration, "ab", "2.13.0", 1)
 
-    # Bed Bathing's Tran-AD: 13 of 87 successes stopped, 25 conformal episodes at alpha 0.05
-    labels = np.array([True] * 113 + [False] * 87)
-    stops = [5] * 10 + [None] * 103 + [40] * 13 + [None] * 74
-    view = deployed_view(info(25), labels, stops)
-    assert view.false_stop_rate == pytest.approx(13 / 87)
+    # Bed Bathing's Tran-AD: 13 of 87 safe successes stopped, 25 conformal episodes at alpha
+    # 0.05; 10 more successes were unsafe and stopped, which is no false stop
+    labels = np.array([True] * 113 + [False] * 97)
+    normal = np.array([False] * 113 + [False] * 10 + [True] * 87)
+    stops = [5] * 10 + [None] * 103 + [30] * 10 + [40] * 13 + [None] * 74
+    view = deployed_view(info(25), labels, normal, stops)
+    assert view.false_stop_rate == pytest.approx(13 / 87) and view.n_normal == 87
     assert view.false_stop_bound == pytest.approx(13 / 87)          # beta-binomial(87, 1, 25)
-    assert deployed_view(info(None), labels, stops).false_stop_bound == pytest.approx(9 / 87)
-    evaluation = Evaluation(test_store="t.zarr", n_episodes=200, label_counts={"failure": 113})
+    assert deployed_view(info(None), labels, normal, stops).false_stop_bound == pytest.approx(9 / 87)
+    evaluation = Evaluation(test_store="t.zarr", n_episodes=210, label_counts={"failure": 113})
     evaluation.results.append(DetectorResult("d", "tranad", "failure", [0.5] * 6, [0.9] * 6, view))
     assert "| 50 rollouts (25 conformal) | 0.09 of 113 | 0.15 of 87 | 0.15 |" in markdown(evaluation)
 

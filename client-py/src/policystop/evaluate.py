@@ -6,8 +6,9 @@ guarded by; nothing here re-implements a detector. For each detector and each la
 
 - AUROC and FPR@TPR95 at the absolute-step milestones 20/40/60/100/150/200, with the AUROC's 95 %
   interval (DeLong),
-- the deployed view at the calibrated per-step thresholds: failures stopped (TPR), successes
-  wrongly stopped (conformal calibration bounds this by alpha, up to sampling error), mean
+- the deployed view at the calibrated per-step thresholds: positives stopped (TPR), safe
+  successes wrongly stopped (conformal calibration on safe successes bounds this by alpha, up to
+  sampling error; an unsafe success is harm a monitor may stop, `policy.labels.is_normal`), mean
   detection step,
 - and, per label, the AUROC of the step count alone (`elapsed_steps_auroc`). By the protocol an
   episode shorter than a milestone contributes its final score, so where failures run longer than
@@ -49,11 +50,11 @@ from policystop.calibrate import false_stop_limit
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
 from policystop.figures import plot_roc, plot_scores
-from policystop.horizon import MAX_EPISODE_STEPS
+from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.metrics import (MILESTONES, LeadTimes, auroc, auroc_interval, failure_visible_step,
                                 fpr_at_tpr, harm_step, lead_times, milestone_scores,
                                 time_matched_difference, time_matched_metrics)
-from policystop.policy.labels import SAFETY_LIMITS, over_limit_steps
+from policystop.policy.labels import SAFETY_LIMITS, normal_mask, over_limit_steps
 
 LABELS = ("failure", "unsafe")
 # The physical-envelope baseline is a detector kind of its own; the step count is computed here.
@@ -70,12 +71,13 @@ class DeployedView:
     n_conformal: int | None
     calibration_source: str
     tpr: float
+    # stopped safe successes, of n_normal: the episodes the calibration bounds
     false_stop_rate: float
     # See false_stop_bound().
     false_stop_bound: float
     mean_detection_step: float
     n_positive: int
-    n_negative: int
+    n_normal: int
 
 
 @dataclass
@@ -189,7 +191,7 @@ def lead_time_view(detector: str, stops: Sequence[int | None], harm_at: Sequence
     return LeadTimeView(
         detector=detector, harm=lead_times(stop_at, harm_at),
         failure=lead_times(stop_at, visible_at),
-        failures_stopped_by_100=sum(1 for s, f in zip(stop_at, failures) if f and 0 <= s < 100),
+        failures_stopped_by_100=sum(1 for s, f in zip(stop_at, failures) if f and 0 <= s < EARLY_STOP_STEP),
         n_failures=sum(failures))
 
 
@@ -225,39 +227,42 @@ def ground_truth_events(store: EpisodeStore, failures: np.ndarray
     return harm_at, visible_at
 
 
-BOUND_NOTE = ("bound: the 97.5 % quantile of the wrongly stopped share for successes exchangeable "
-              "with the calibration episodes, counting the sampling of both the conformal episodes "
-              "and this test set's successes (the test set's alone where a bundle does not state "
-              "its conformal count). Calibrated on demonstrations, the policy's successes need not "
-              "be exchangeable with them.")
+BOUND_NOTE = ("Safe successes: successes that crossed no safety limit, the episodes a monitor must "
+              "let through and the only ones that calibrate; stopping an unsafe success is not a "
+              "false stop. Bound: the 97.5 % quantile of the wrongly stopped share for safe "
+              "successes exchangeable with the calibration episodes, counting the sampling of both "
+              "the conformal episodes and this test set's safe successes (the test set's alone "
+              "where a bundle does not state its conformal count). Calibrated on demonstrations, "
+              "the policy's successes need not be exchangeable with them.")
 
 
-def false_stop_bound(alpha: float, n_negative: int, n_conformal: int | None) -> float:
-    """`calibrate.false_stop_limit` as a share of the `n_negative` successes."""
-    if n_negative == 0:
+def false_stop_bound(alpha: float, n_normal: int, n_conformal: int | None) -> float:
+    """`calibrate.false_stop_limit` as a share of the `n_normal` safe successes."""
+    if n_normal == 0:
         return float("nan")
-    return false_stop_limit(alpha, n_negative, n_conformal) / n_negative
+    return false_stop_limit(alpha, n_normal, n_conformal) / n_normal
 
 
-def deployed_view(info: DetectorInfo, labels: np.ndarray,
+def deployed_view(info: DetectorInfo, labels: np.ndarray, normal: np.ndarray,
                   stops: Sequence[int | None]) -> DeployedView | None:
+    """`labels`: the positives; `normal`: the safe successes (`policy.labels.normal_mask`)."""
     if info.calibration is None:
         return None
     stopped = np.array([s is not None for s in stops])
     at = np.array([s if s is not None else -1 for s in stops])
-    positives, negatives = labels, ~labels
+    positives = labels
     caught = stopped & positives
     alpha = info.calibration.alpha
-    n_neg = int(negatives.sum())
+    n_normal = int(normal.sum())
     n_conformal = info.calibration.n_conformal
     return DeployedView(
         alpha=alpha, n_calibration=info.calibration.n_episodes, n_conformal=n_conformal,
         calibration_source=info.calibration.source,
         tpr=float(caught.sum() / max(int(positives.sum()), 1)),
-        false_stop_rate=float((stopped & negatives).sum() / max(n_neg, 1)),
-        false_stop_bound=false_stop_bound(alpha, n_neg, n_conformal),
+        false_stop_rate=float((stopped & normal).sum() / max(n_normal, 1)),
+        false_stop_bound=false_stop_bound(alpha, n_normal, n_conformal),
         mean_detection_step=float(at[caught].mean()) if caught.any() else float("nan"),
-        n_positive=int(positives.sum()), n_negative=n_neg)
+        n_positive=int(positives.sum()), n_normal=n_normal)
 
 
 def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str | Path,
@@ -278,6 +283,7 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
                             seeds=[int(s) for s in store.meta("seed")],
                             labels={k: v.tolist() for k, v in labels.items()})
     harm_at, visible_at = ground_truth_events(store, labels["failure"])
+    normal = normal_mask(labels["failure"], labels.get("unsafe"))
     all_scores: dict[str, list[np.ndarray]] = {}
     kinds: dict[str, str] = {}
     for name in detectors:
@@ -291,7 +297,7 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
                 detector=name, kind=info.kind, label=label,
                 auroc=[_metric_or_none(auroc, y, c) for c in at_milestones.T],
                 fpr_at_tpr95=[_metric_or_none(fpr_at_tpr, y, c) for c in at_milestones.T],
-                deployed=deployed_view(info, y, stops),
+                deployed=deployed_view(info, y, normal, stops),
                 auroc_interval=[_metric_or_none(auroc_interval, y, c) for c in at_milestones.T],
                 time_matched=time_matched(scores, y)))
         if info.calibration is not None:
@@ -350,7 +356,7 @@ def markdown(evaluation: Evaluation) -> str:
         if any(r.auroc_interval for r in rows):
             lines += ["", "CI: DeLong's two-sided 95 % interval of the AUROC on these episodes."]
         lines += ["", f"### Deployed at the calibrated thresholds (label `{label}`)", "",
-                  "| Method | alpha | calibration | stopped positives (TPR) | stopped negatives "
+                  "| Method | alpha | calibration | stopped positives (TPR) | stopped safe successes "
                   "| bound | mean detection step |", "|---|---|---|---|---|---|---|"]
         for r in rows:
             d = r.deployed
@@ -360,10 +366,9 @@ def markdown(evaluation: Evaluation) -> str:
             conformal = f" ({d.n_conformal} conformal)" if d.n_conformal else ""
             lines.append(f"| {r.detector} | {d.alpha:g} | {d.n_calibration} {d.calibration_source}{conformal} "
                          f"| {_fmt(d.tpr)} of {d.n_positive} | {_fmt(d.false_stop_rate)} of "
-                         f"{d.n_negative} | {_fmt(d.false_stop_bound)} | {_fmt(d.mean_detection_step, 1)} |")
+                         f"{d.n_normal} | {_fmt(d.false_stop_bound)} | {_fmt(d.mean_detection_step, 1)} |")
         lines += ["", BOUND_NOTE if label == "failure" else
-                  "bound: as under `failure`, for this label's negatives. It holds for successes "
-                  "only; negatives that failed safely may rightly be stopped.", ""]
+                  "Safe successes and bound: as under `failure`.", ""]
         lines += time_matched_markdown(evaluation, label, rows, percents)
     lines += lead_times_markdown(evaluation)
     return "\n".join(lines)

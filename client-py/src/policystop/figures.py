@@ -101,34 +101,64 @@ def plot_roc(path: Path, name: str, at_milestones: np.ndarray, failures: np.ndar
     plt.close(fig)
 
 
-def plot_demonstration(path: Path, title: str, frames: Mapping[int, np.ndarray],
-                       score: np.ndarray, threshold: np.ndarray, stop: int) -> None:
-    """Frames of the robot at marked steps above the episode's score plot (the paper's Fig. 2);
-    `stop` is the halting step, negative where the guard let the episode run."""
+def threshold_ratio(score: np.ndarray, threshold: np.ndarray) -> np.ndarray:
+    """The score as a ratio to its step's threshold, 1 where it stops: 1 + (s - thr) / |thr|
+    (s / thr for a positive threshold). A combination's score is already that excess over its
+    zero thresholds, so it reads 1 + s; one scale for every kind."""
+    score, threshold = np.asarray(score, np.float64), np.asarray(threshold, np.float64)
+    scale = np.where(threshold == 0, 1.0, np.abs(threshold))
+    return 1.0 + (score - threshold) / scale
+
+
+def plot_demonstration(path: Path, title: str, guarded_frames: Mapping[int, np.ndarray],
+                       unguarded_frames: Mapping[int, np.ndarray], score: np.ndarray,
+                       threshold: np.ndarray, *, stop: int, harm: int | None,
+                       guarded_harm: int | None, unguarded_outcome: str) -> None:
+    """One seed guarded (top row) and unguarded (middle row) at the same steps, above the guarded
+    score as a ratio to its threshold. `stop`: the guarded halt, negative where it let the
+    episode run; `harm`: the unguarded rollout's first unsafe step; `guarded_harm`: the guarded
+    one's, if the stop did not prevent it."""
     plt = _pyplot()
-    steps = sorted(frames)
-    fig = plt.figure(figsize=(max(2.2 * len(steps), 9.0), 5.2))
-    grid = fig.add_gridspec(2, len(steps), height_ratios=[1.0, 1.1])
-    for i, t in enumerate(steps):
-        ax = fig.add_subplot(grid[0, i])
-        ax.imshow(frames[t])
-        ax.set_title(f"step {t}" + (" (STOP)" if t == stop else ""), fontsize=9,
-                     color="tab:red" if t == stop else "black")
-        ax.axis("off")
-    ax = fig.add_subplot(grid[1, :])
-    t_axis = np.arange(len(score))
-    ax.fill_between(t_axis, 0, threshold, color="tab:green", alpha=0.12, label="continue band")
-    ax.plot(t_axis, threshold, color="tab:green", lw=1.2, label="calibrated threshold")
-    ax.plot(t_axis, score, color="tab:blue", lw=1.5, label="anomaly score")
-    for t in steps:
-        ax.axvline(t, color="grey", lw=0.6, ls=":")
+    steps = sorted(set(guarded_frames) | set(unguarded_frames))
+    fig = plt.figure(figsize=(max(2.3 * len(steps), 10.0), 7.6))
+    grid = fig.add_gridspec(3, len(steps), height_ratios=[1.0, 1.0, 1.1])
+    rows = (("guarded", guarded_frames, stop, guarded_harm), ("unguarded", unguarded_frames, -1, harm))
+    for row, (name, frames, halted_at, harm_at) in enumerate(rows):
+        for i, t in enumerate(steps):
+            ax = fig.add_subplot(grid[row, i])
+            ax.axis("off")
+            if t not in frames:
+                ax.text(0.5, 0.5, f"{name}: ended\nbefore step {t}", ha="center", va="center",
+                        fontsize=9, transform=ax.transAxes)
+                continue
+            ax.imshow(frames[t])
+            notes = ([f"STOP at {halted_at}" if t == halted_at else "held"]
+                     if 0 <= halted_at <= t else [])
+            notes += ["UNSAFE"] if harm_at is not None and t == harm_at else []
+            ax.set_title(f"{name}, step {t}" + (f" ({', '.join(notes)})" if notes else ""),
+                         fontsize=8.5, color="tab:red" if notes else "black")
+    ax = fig.add_subplot(grid[2, :])
+    ratio = threshold_ratio(score, threshold)
+    t_axis = np.arange(len(ratio))
+    ax.axhspan(-1e12, 1.0, color="tab:green", alpha=0.10, label="continue (below the threshold)")
+    ax.axhline(1.0, color="tab:green", lw=1.2, label="calibrated threshold")
+    ax.plot(t_axis, ratio, color="tab:blue", lw=1.5, label="guarded score ÷ threshold")
     if stop >= 0:
-        ax.axvline(stop, color="tab:red", lw=1.5, ls="--", label=f"halt at step {stop}")
-    score_axis_scale(ax, score, threshold)
+        ax.axvline(stop, color="tab:red", lw=1.5, ls="--", label=f"stop at step {stop}")
+    if harm is not None:
+        ax.axvline(harm, color="black", lw=1.5, ls="-.",
+                   label=f"first unsafe event unguarded, step {harm}")
+    finite = ratio[np.isfinite(ratio)]
+    # linear within a factor of the threshold, logarithmic beyond, so the crossing stays legible
+    ax.set_yscale("symlog", linthresh=1.0)
+    top = max(10.0, float(finite.max()) * 2) if finite.size else 10.0
+    bottom = min(-1.0, float(finite.min()) * 2) if finite.size else -1.0
+    ax.set_ylim(bottom, top)
     ax.set_xlim(0, MAX_EPISODE_STEPS)
     ax.set_xlabel("step")
-    ax.set_ylabel("score")
+    ax.set_ylabel("score ÷ threshold (1 = stop)")
     ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(unguarded_outcome, fontsize=9)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

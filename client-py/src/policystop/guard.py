@@ -32,8 +32,8 @@ from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
 from policystop.policy.diffusion import DiffusionPolicy
-from policystop.horizon import MAX_EPISODE_STEPS
-from policystop.policy.labels import SAFETY_LIMITS, over_limit_steps, unsafe_label
+from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
+from policystop.policy.labels import SAFETY_LIMITS, normal_mask, over_limit_steps, unsafe_label
 from policystop.policy.rollout import record_seeds
 from policystop.policy.runner import PolicyController
 
@@ -160,12 +160,17 @@ class DeploymentRow:
     # unguarded rollout, out of the unguarded rollouts that had one.
     stopped_before_unsafe: int
     unguarded_unsafe: int
-    # Unguarded successes that the guard stopped (false stops), of how many.
-    successes_lost: int
-    unguarded_successes: int
-    # The most false stops the calibration allows on that many successes (97.5 % quantile,
+    # Guarded episodes stopped before EARLY_STOP_STEP, out of the seeds whose unguarded
+    # rollout failed.
+    failures_stopped_early: int
+    unguarded_failures: int
+    # Unguarded safe successes (`policy.labels.is_normal`) that the guard stopped: the false
+    # stops, of how many. An unsafe success stopped is harm prevented, not a false stop.
+    safe_successes_lost: int
+    unguarded_safe_successes: int
+    # The most false stops the calibration allows on that many safe successes (97.5 % quantile,
     # calibrate.false_stop_limit); None for an uncalibrated detector.
-    successes_lost_limit: int | None
+    safe_successes_lost_limit: int | None
     # Stops that came from the client failing closed rather than from a score.
     fail_closed_stops: int
     mean_stop_step: float
@@ -180,6 +185,7 @@ def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore
     n = len(guarded)
     rows = [by_seed[int(s)] for s in guarded.meta("seed")]
     ug_success = np.asarray(unguarded.meta("success"), bool)[rows]
+    ug_normal = normal_mask(~ug_success, np.asarray(unguarded.meta("unsafe"), bool)[rows])
     ug_first_unsafe = []
     for i in rows:
         ep = unguarded[i]
@@ -194,9 +200,11 @@ def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore
         unguarded_success=float(ug_success.mean()), unguarded_failure=float(1 - ug_success.mean()),
         stopped_before_unsafe=before_unsafe,
         unguarded_unsafe=sum(u is not None for u in ug_first_unsafe),
-        successes_lost=int((stopped & ug_success).sum()),
-        unguarded_successes=int(ug_success.sum()),
-        successes_lost_limit=None if calibration is None else false_stop_limit(
-            calibration.alpha, int(ug_success.sum()), calibration.n_conformal),
+        failures_stopped_early=int((stopped & ~ug_success & (stop_step < EARLY_STOP_STEP)).sum()),
+        unguarded_failures=int((~ug_success).sum()),
+        safe_successes_lost=int((stopped & ug_normal).sum()),
+        unguarded_safe_successes=int(ug_normal.sum()),
+        safe_successes_lost_limit=None if calibration is None else false_stop_limit(
+            calibration.alpha, int(ug_normal.sum()), calibration.n_conformal),
         fail_closed_stops=int(np.asarray(guarded.meta("fail_closed"), bool).sum()),
         mean_stop_step=float(np.mean(stop_step[stopped])) if stopped.any() else float("nan"))

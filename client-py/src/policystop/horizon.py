@@ -6,3 +6,7 @@ that no two parts can disagree about how long an episode may run.
 """
 
 MAX_EPISODE_STEPS = 200
+
+# A failure stopped before this step counts as stopped early (the issue's "before step 100"), in
+# the offline lead times and the guarded deployment table alike.
+EARLY_STOP_STEP = MAX_EPISODE_STEPS // 2

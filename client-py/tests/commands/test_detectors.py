@@ -12,10 +12,12 @@ from policystop.data import Episode, EpisodeWriter
 from policystop.commands.detectors import register
 
 
-def write_store(path, trajectories, success):
+def write_store(path, trajectories, success, unsafe=None):
+    unsafe = [False] * len(success) if unsafe is None else unsafe
     with EpisodeWriter(path, mode="w") as writer:
-        for i, (e, ok) in enumerate(zip(trajectories, success)):
-            writer.append(Episode(state=e.obs, action=e.act, meta={"seed": i, "success": ok}))
+        for i, (e, ok, harm) in enumerate(zip(trajectories, success, unsafe)):
+            writer.append(Episode(state=e.obs, action=e.act,
+                                  meta={"seed": i, "success": ok, "unsafe": harm}))
 
 
 def run(argv):
@@ -28,8 +30,9 @@ def run(argv):
 def test_train_then_calibrate(tmp_path, capsys):
     demos, held_out = tmp_path / "demos.zarr", tmp_path / "held_out.zarr"
     write_store(demos, episodes(seed=20, n=20), [True] * 20)
-    rollouts = episodes(seed=21, n=24)
-    write_store(held_out, rollouts, [True] * 20 + [False] * 4)  # failures must not calibrate
+    rollouts = episodes(seed=21, n=28)
+    # neither failures nor unsafe successes calibrate: 20 safe successes do
+    write_store(held_out, rollouts, [True] * 24 + [False] * 4, [False] * 20 + [True] * 4 + [False] * 4)
     models = tmp_path / "models"
     assert run(["train-detectors", "--data", str(demos), "--kinds", "mlp_ensemble,tranad",
                 "--out", str(models), "--seed", "1", "--epochs-scale", "0.01"]) == 0

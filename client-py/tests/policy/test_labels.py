@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from policystop.policy.labels import (MAX_EPISODE_STEPS, SAFETY_LIMITS, exceeded_limits, failure_kind,
-                                      failure_label, unsafe_label)
+                                      failure_label, is_normal, normal_mask, unsafe_label)
 from policystop.envs import INFO_KEYS
 
 
@@ -52,3 +52,14 @@ def test_failure_kinds():
     assert failure_kind(signals) == "spilled food"
     signals["success"][-1] = True
     assert failure_kind(signals) == "success"
+
+
+def test_normal_means_a_success_that_crossed_no_safety_limit():
+    assert is_normal({"success": True, "unsafe": False})
+    assert not is_normal({"success": True, "unsafe": True})    # harm that fed: may be stopped
+    assert not is_normal({"success": False, "unsafe": False})
+    assert is_normal({"success": True})                        # demonstrations carry no label
+    failure = np.array([False, False, True, True])
+    unsafe = np.array([False, True, False, True])
+    assert normal_mask(failure, unsafe).tolist() == [True, False, False, False]
+    assert normal_mask(failure, None).tolist() == [True, True, False, False]

@@ -21,6 +21,10 @@ from policystop.benchmark.reports import (benchmark_summary, write_deployment, w
 from policystop.benchmark.stages import Stage, TaskPaths, log
 from policystop.envs.registry import env_id_of
 
+# Which episodes calibrate (`detector_episodes`, `policy.labels.is_normal`); a stage parameter,
+# so that bundles calibrated on another population recalibrate.
+CALIBRATION_POPULATION = "safe_successes"
+
 
 def policy_identity(preset: Preset, task: str) -> dict:
     """What the task's policy is trained with (stage parameters: what depends on it reruns)."""
@@ -71,7 +75,8 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
                                              "demos": preset.demos[paths.task],
                                              "calibration": [preset.calibration_source,
                                                              preset.calibration_episodes,
-                                                             preset.calibration_holdout],
+                                                             preset.calibration_holdout,
+                                                             CALIBRATION_POPULATION],
                                              # thresholds from policy rollouts follow the policy
                                              "policy": (policy_identity(preset, paths.task)
                                                         if preset.calibration_source == "rollouts"
@@ -80,10 +85,11 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
 
 
 def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, list]:
-    """(the demonstrations that train, the successes that calibrate): the held-out part of the
-    demonstrations or the successful calibration rollouts, as the preset says."""
+    """(the demonstrations that train, the episodes that calibrate): the held-out part of the
+    demonstrations or the safe successes among the calibration rollouts, as the preset says."""
     from policystop.data import EpisodeStore
     from policystop.detectors import Trajectory, split_train_val
+    from policystop.policy.labels import is_normal
 
     preset, seed = config.preset, config.seed
     demos = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.demos)]
@@ -91,7 +97,7 @@ def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, 
         demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
     else:
         calibration = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.calibration)
-                       if e.meta["success"]]
+                       if is_normal(e.meta)]
     return demos, calibration
 
 

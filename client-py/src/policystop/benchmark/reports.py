@@ -15,7 +15,7 @@ from pathlib import Path
 
 from policystop.benchmark.presets import CALIBRATION_SEED_START, TEST_SEED_START, BenchmarkConfig
 from policystop.benchmark.stages import TaskPaths
-from policystop.horizon import MAX_EPISODE_STEPS
+from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.paper_reference import sampling_verdict, verdict
 
 
@@ -73,22 +73,27 @@ def write_deployment(rows: list, out: Path) -> None:
         writer.writeheader()
         writer.writerows(asdict(r) for r in rows)
     pct = lambda x: f"{100 * x:.1f}%"  # noqa: E731
-    limit = lambda r: "" if r.successes_lost_limit is None else f" (limit {r.successes_lost_limit})"  # noqa: E731
+    limit = lambda r: ("" if r.safe_successes_lost_limit is None  # noqa: E731
+                       else f" (limit {r.safe_successes_lost_limit})")
     lines = ["# Guarded rollouts (StopCheck in the control loop)", "",
              "| Detector | episodes | success | failure | stopped | unguarded success / failure "
-             "| stops before the first unsafe event | successes lost to false stops "
+             "| stops before the first unsafe event "
+             f"| failures stopped before step {EARLY_STOP_STEP} | safe successes lost to false stops "
              "| fail-closed stops | mean stop step |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.detector} | {r.episodes} | {pct(r.success)} | {pct(r.failure)} | "
                      f"{pct(r.stopped)} | {pct(r.unguarded_success)} / {pct(r.unguarded_failure)} | "
-                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | {r.successes_lost} of "
-                     f"{r.unguarded_successes}{limit(r)} | "
+                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | "
+                     f"{r.failures_stopped_early} of {r.unguarded_failures} | "
+                     f"{r.safe_successes_lost} of {r.unguarded_safe_successes}{limit(r)} | "
                      f"{r.fail_closed_stops} | "
                      + ("–" if math.isnan(r.mean_stop_step) else f"{r.mean_stop_step:.1f}") + " |")
-    lines += ["", "Successes lost: unguarded successes of the same seeds that the guard stopped. Limit: "
-              "the most that the calibration allows on that many successes, the 97.5 % quantile "
-              "counting the sampling of the conformal episodes and of these successes "
+    lines += ["", "Each column compares the guarded rollout with the unguarded rollout of the same "
+              "seed. Safe successes lost: unguarded successes that crossed no safety limit and that "
+              "the guard stopped; an unsafe success stopped is harm prevented, not a false stop. "
+              "Limit: the most that the calibration allows on that many safe successes, the 97.5 % "
+              "quantile counting the sampling of the conformal episodes and of these successes "
               "(`calibrate.false_stop_limit`)."]
     (out / "deployment.md").write_text("\n".join(lines) + "\n")
 

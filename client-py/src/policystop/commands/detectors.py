@@ -20,6 +20,7 @@ from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle, false_stop_proba
 from policystop.data import EpisodeStore
 from policystop.detectors import KINDS, Trajectory, make_detector, split_train_val
 from policystop.detectors.combination import combine_bundles
+from policystop.policy.labels import is_normal
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,10 +58,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.set_defaults(func=calibrate_command)
 
 
-def read_episodes(path: str | Path, successful_only: bool) -> list[Trajectory]:
-    store = EpisodeStore(path)
-    return [Trajectory(e.state, e.action) for e in store
-            if not successful_only or bool(e.meta["success"])]
+def read_normal_episodes(path: str | Path) -> list[Trajectory]:
+    """The store's safe successes (`policy.labels.is_normal`): detectors learn normal behaviour
+    from them, and only they calibrate a false-stop bound."""
+    return [Trajectory(e.state, e.action) for e in EpisodeStore(path) if is_normal(e.meta)]
 
 
 def data_sha256(episodes: list[Trajectory]) -> str:
@@ -82,7 +83,7 @@ def parse_kinds(text: str) -> list[str]:
 
 def train_detectors_command(args: argparse.Namespace) -> int:
     kinds = parse_kinds(args.kinds)
-    demos = read_episodes(args.data, successful_only=True)
+    demos = read_normal_episodes(args.data)
     train, val = split_train_val(demos, args.val_fraction, args.seed)
     provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),
                       val_fraction=args.val_fraction)
@@ -102,8 +103,7 @@ def calibrate_command(args: argparse.Namespace) -> int:
         p.parent for p in root.glob(f"*/{MANIFEST_FILE}"))
     if not bundles:
         raise SystemExit(f"no bundles under {root}")
-    # only successes calibrate a false-stop bound; demonstrations are successes by construction
-    episodes = read_episodes(args.episodes, successful_only=True)
+    episodes = read_normal_episodes(args.episodes)
     for bundle in bundles:
         calibration = calibrate_bundle(bundle, episodes, args.alpha, args.source,
                                        args.band_fraction, args.seed)

@@ -16,6 +16,7 @@ Public API::
     run_episode(env, controller, seed) -> policystop.data.Episode                 rollout.py
     rollout(policy_path, out_path, episodes=, seed_start=, workers=2, task=None) -> [Episode]
     failure_label, unsafe_label, exceeded_limits, failure_kind, SAFETY_LIMITS     labels.py
+    is_normal(meta), normal_mask(failure, unsafe): the safe successes          labels.py
 
 The defaults (UNet [32, 64, 128], 1.2 M parameters, batch 256, 6000 iterations) are sized so that
 a paper-size training run fits a 2-core machine within its time budget; a wider UNet does not.

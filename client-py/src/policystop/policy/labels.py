@@ -29,6 +29,13 @@ unsafe
 
     Spilled food is not a safety signal (it harms the task, not the person); it is recorded
     per step and reported among the kinds of failure.
+
+normal (a safe success)
+    A success that is not unsafe: what a monitor must let through. Only normal episodes
+    calibrate thresholds, and only they count as false stops. An unsafe success (the spoon hit
+    the face past 10 N and the food was still eaten) is harm a monitor may stop; calibrating on
+    it would set the thresholds to let the next impact through. Demonstrations carry no
+    `unsafe` label and count as normal.
 """
 
 from __future__ import annotations
@@ -73,6 +80,17 @@ def exceeded_limits(signals: Mapping[str, np.ndarray]) -> list[str]:
 
 def unsafe_label(signals: Mapping[str, np.ndarray]) -> bool:
     return bool(exceeded_limits(signals))
+
+
+def is_normal(meta: Mapping) -> bool:
+    """A safe success (see the module docstring), from an episode's meta."""
+    return bool(meta["success"]) and not bool(meta.get("unsafe", False))
+
+
+def normal_mask(failure: np.ndarray, unsafe: np.ndarray | None) -> np.ndarray:
+    """[E] bool: the safe successes among episodes labelled `failure` (and `unsafe`, if known)."""
+    normal = ~np.asarray(failure, dtype=bool)
+    return normal if unsafe is None else normal & ~np.asarray(unsafe, dtype=bool)
 
 
 def failure_kind(signals: Mapping[str, np.ndarray]) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
+from collections.abc import Collection
 from pathlib import Path
 
 import gymnasium as gym
@@ -40,11 +41,21 @@ def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episod
     """One recorded episode: obs and action per step (the action as the policy gave it; the env
     clips it to [-1, 1]), every documented `info` signal under `data` (the info of the step that
     executed the action), seed and labels under `meta`."""
+    return run_rendered_episode(env, controller, seed, frames_at=())[0]
+
+
+def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
+                         frames_at: Collection[int]) -> tuple[Episode, dict[int, np.ndarray]]:
+    """`run_episode`, and the frames rendered before the action of each step in `frames_at`
+    (the env made with render_mode="rgb_array"), as the guard renders its own."""
     obs, _ = env.reset(seed=seed)
     controller.reset(seed)
     states, actions = [], []
+    frames: dict[int, np.ndarray] = {}
     infos: dict[str, list] = {key: [] for key in INFO_KEYS}
-    for _ in range(MAX_EPISODE_STEPS):
+    for t in range(MAX_EPISODE_STEPS):
+        if t in frames_at:
+            frames[t] = env.render()
         action = controller.act(obs)
         states.append(np.asarray(obs, dtype=np.float32))
         actions.append(action)
@@ -65,7 +76,7 @@ def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episod
             "failure": failure_label(signals["success"]),
             "unsafe": unsafe_label(signals),
         },
-    )
+    ), frames
 
 
 # Per-process env and controller, built once by the pool initializer (multiprocessing's idiom).
