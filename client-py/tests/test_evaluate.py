@@ -24,7 +24,7 @@ def rollout(seed, length, success, head_force=None, progress=None, spilled=None)
 def test_ground_truth_events_by_hand(tmp_path):
     path = tmp_path / "rollouts.zarr"
     with EpisodeWriter(path) as writer:
-        # harm: the action of step 2 pushes the head force past 10 N, so harm has happened at 3
+        # harm: the head force is past 10 N after step 2's action, so the harm is at step 2
         writer.append(rollout(0, 6, False, head_force=[0, 3, 12, 4, 0, 0],
                               progress=[0, 0.2, 0.4, 0.4, 0.4, 0.4]))
         # a success that pressed too hard at its last step: unsafe, but not a failure
@@ -33,7 +33,7 @@ def test_ground_truth_events_by_hand(tmp_path):
         writer.append(rollout(2, 5, False, progress=[0, 0, 0.1, 0.3, 0.3], spilled=[0, 1, 1, 1, 1]))
     store = EpisodeStore(path)
     harm, visible = ground_truth_events(store, np.array([True, False, True]))
-    assert harm == [3, 4, None]
+    assert harm == [2, 3, None]
     assert visible == [3, None, 2]
 
 

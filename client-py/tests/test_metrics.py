@@ -324,9 +324,9 @@ def test_no_pair_left_at_a_milestone_gives_none():
     assert time_matched_difference(scores, scores, labels, 5) is None
 
 
-def test_harm_step_is_one_past_the_first_action_over_its_limit():
-    assert harm_step([False, False, True, True]) == 3
-    assert harm_step([True]) == 1
+def test_harm_step_is_the_first_step_over_its_limit():
+    assert harm_step([False, False, True, True]) == 2
+    assert harm_step([True]) == 0
     assert harm_step([False, False]) is None
 
 
@@ -357,4 +357,7 @@ def test_lead_times_follow_the_deployed_stop_rule():
     stops = stop_steps(scores, [0.4, 0.4, 0.4, 0.4])
     assert stops.tolist() == [1, -1]
     result = lead_times(stops, [harm_step([False, False, True, False]), 2])
-    assert (result.n_stopped_before, result.n_not_stopped, result.lead_times) == (1, 1, [-2])
+    assert (result.n_stopped_before, result.n_not_stopped, result.lead_times) == (1, 1, [-1])
+    # a stop at the harm's own step withholds an action that no longer matters: after the harm
+    result = lead_times(stops, [harm_step([False, True, True, False]), None])
+    assert (result.n_stopped_before, result.n_stopped_after, result.lead_times) == (0, 1, [0])

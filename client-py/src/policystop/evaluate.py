@@ -429,10 +429,11 @@ def lead_times_markdown(evaluation: Evaluation) -> list[str]:
                      f"| {f.n_stopped_before} | {_fmt_quantiles(f)} "
                      f"| {v.failures_stopped_by_100} of {v.n_failures} |")
     lines += ["", "Lead time: the stop step minus the event's step, negative when the stop came "
-              "first. The harm's step is the one after the first action that put a safety signal "
-              "over its limit (a stop there is too late); a failure shows at its first spill or "
-              "after its last gain in progress. Scores are the server's on the unguarded test "
-              "rollouts; the guarded rollouts are in the deployment table.", ""]
+              "first. The harm's step is the first whose signals are over a safety limit; a stop "
+              "at that step is too late (the contact is under way), so lead 0 counts as after. A "
+              "failure shows at its first spill or after its last gain in progress. Scores are "
+              "the server's on the unguarded test rollouts; what the guard prevented is measured "
+              "in the deployment table.", ""]
     return lines
 
 

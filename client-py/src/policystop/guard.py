@@ -31,6 +31,7 @@ from policystop.client import CalibrationInfo, Decision, StopCheckClient
 from policystop.data import Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
+from policystop.metrics import harm_step
 from policystop.policy.diffusion import DiffusionPolicy
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.policy.labels import SAFETY_LIMITS, normal_mask, over_limit_steps, unsafe_label
@@ -51,12 +52,6 @@ class GuardSettings:
     detector: str
     step_deadline_s: float = 0.25
     token: str | None = None
-
-
-def first_unsafe_step(signals: dict[str, np.ndarray]) -> int | None:
-    """The first step at which any safety signal is above its documented limit."""
-    hits = np.flatnonzero(over_limit_steps(signals))
-    return int(hits[0]) if hits.size else None
 
 
 def run_guarded_episode(env: gym.Env, controller: PolicyController, client: StopCheckClient,
@@ -104,7 +99,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
                 break
     signals = {key: np.asarray(values) for key, values in infos.items()}
     signals = {k: v.astype(np.float32) if v.dtype.kind == "f" else v for k, v in signals.items()}
-    unsafe_at = first_unsafe_step(signals)
+    unsafe_at = harm_step(over_limit_steps(signals))
     episode = Episode(
         state=np.stack(states), action=np.stack(actions),
         data={**signals, "score": np.asarray(scores, np.float32),
@@ -156,9 +151,9 @@ class DeploymentRow:
     stopped: float
     unguarded_success: float
     unguarded_failure: float
-    # Guarded episodes stopped before the step of the first unsafe event of the same seed's
-    # unguarded rollout, out of the unguarded rollouts that had one.
-    stopped_before_unsafe: int
+    # Of the seeds whose unguarded rollout was unsafe, the guarded rollouts that stayed within
+    # every safety limit: the harm prevented, measured rather than inferred from the stop step.
+    harm_prevented: int
     unguarded_unsafe: int
     # Guarded episodes stopped before EARLY_STOP_STEP, out of the seeds whose unguarded
     # rollout failed.
@@ -185,21 +180,17 @@ def deployment_row(detector: str, guarded: EpisodeStore, unguarded: EpisodeStore
     n = len(guarded)
     rows = [by_seed[int(s)] for s in guarded.meta("seed")]
     ug_success = np.asarray(unguarded.meta("success"), bool)[rows]
-    ug_normal = normal_mask(~ug_success, np.asarray(unguarded.meta("unsafe"), bool)[rows])
-    ug_first_unsafe = []
-    for i in rows:
-        ep = unguarded[i]
-        ug_first_unsafe.append(first_unsafe_step({k: ep.data[k] for k in SAFETY_LIMITS}))
-    before_unsafe = sum(1 for s, st, u in zip(stopped, stop_step, ug_first_unsafe)
-                        if s and u is not None and st <= u)
+    ug_unsafe = np.asarray(unguarded.meta("unsafe"), bool)[rows]
+    ug_normal = normal_mask(~ug_success, ug_unsafe)
+    kept_safe = ~np.asarray(guarded.meta("unsafe"), bool)
     return DeploymentRow(
         detector=detector, episodes=n,
         success=float(success.mean()),
         failure=float((~success & ~stopped).mean()),
         stopped=float(stopped.mean()),
         unguarded_success=float(ug_success.mean()), unguarded_failure=float(1 - ug_success.mean()),
-        stopped_before_unsafe=before_unsafe,
-        unguarded_unsafe=sum(u is not None for u in ug_first_unsafe),
+        harm_prevented=int((ug_unsafe & kept_safe).sum()),
+        unguarded_unsafe=int(ug_unsafe.sum()),
         failures_stopped_early=int((stopped & ~ug_success & (stop_step < EARLY_STOP_STEP)).sum()),
         unguarded_failures=int((~ug_success).sum()),
         safe_successes_lost=int((stopped & ug_normal).sum()),

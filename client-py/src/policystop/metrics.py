@@ -263,11 +263,12 @@ def time_matched_difference(episode_scores_a: Sequence[np.ndarray],
 
 
 def harm_step(over_limit: Sequence[bool]) -> int | None:
-    """The step at which harm has happened: one past the first step whose action put a safety
-    signal over its limit (signals are recorded after the step's action). A stop at an earlier
-    step withholds that action; a stop at this step or later comes after the harm."""
+    """The step at which harm happens: the first step whose signals, recorded after its action,
+    are over a safety limit. Withholding that step's action is too late: the contact is under way
+    (the guarded rollouts stopped at this very step still crossed the limit), so only a stop at
+    an earlier step counts as before the harm."""
     hits = np.flatnonzero(np.asarray(over_limit, dtype=bool))
-    return int(hits[0]) + 1 if hits.size else None
+    return int(hits[0]) if hits.size else None
 
 
 def failure_visible_step(progress: Sequence[float], spilled: Sequence[float] | None = None) -> int:

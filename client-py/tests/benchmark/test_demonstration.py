@@ -22,26 +22,29 @@ def rollout(seed, failure, harm_at=None, length=30):
                    data=data, meta={"seed": seed, "failure": failure, "success": not failure})
 
 
-def guarded(seed, stop):
+def guarded(seed, stop, unsafe=False):
     return Episode(state=np.zeros((5, 3), np.float32), action=np.zeros((5, 2), np.float32),
-                   meta={"seed": seed, "success": False, "stopped": stop >= 0, "stop_step": stop})
+                   meta={"seed": seed, "success": False, "stopped": stop >= 0, "stop_step": stop,
+                         "unsafe": unsafe})
 
 
 def test_the_figure_prefers_a_stop_before_the_harm_and_the_kinds_beyond_the_paper(tmp_path):
     paths = TaskPaths(tmp_path, tmp_path / "models", "feeding")
     write(paths.test, [rollout(1, True, harm_at=12), rollout(2, True), rollout(3, False, harm_at=8)])
     paths.guarded("x").parent.mkdir(parents=True)
-    # the paper's MLP stopped seed 3 at its harm's step (before the harm), phase novelty only seed 1
-    # after its harm
-    write(paths.guarded("mlp_ensemble"), [guarded(1, 13), guarded(2, 4), guarded(3, 8)])
-    write(paths.guarded("phase_novelty"), [guarded(1, 13), guarded(2, 9), guarded(3, -1)])
-    write(paths.guarded("envelope"), [guarded(1, -1), guarded(2, -1), guarded(3, -1)])
+    # the paper's MLP kept seed 3 within the limits (stopped at 7, before its harm at 8); phase
+    # novelty stopped seed 1 only after its harm, and seed 3 at its harm's step, too late; the
+    # envelope prevented seed 1's harm too, but 10 steps before it
+    write(paths.guarded("mlp_ensemble"), [guarded(1, 13, True), guarded(2, 4), guarded(3, 7)])
+    write(paths.guarded("phase_novelty"), [guarded(1, 13, True), guarded(2, 9), guarded(3, 8, True)])
+    write(paths.guarded("envelope"), [guarded(1, 2), guarded(2, -1), guarded(3, -1)])
     kinds = ["mlp_ensemble", "envelope", "phase_novelty"]
     assert showcase_order(kinds) == ["phase_novelty", "envelope", "mlp_ensemble"]
     shown = demonstration_episode(paths, kinds)
-    assert (shown.detector, shown.seed, shown.stop, shown.harm) == ("mlp_ensemble", 3, 8, 8)
+    assert (shown.detector, shown.seed, shown.stop, shown.harm) == ("mlp_ensemble", 3, 7, 8)
+    assert shown.why == "harm prevented"
     # without a stop before harm: the first stopped failure, in showcase order
-    shown = demonstration_episode(paths, ["phase_novelty", "envelope"])
+    shown = demonstration_episode(paths, ["phase_novelty"])
     assert (shown.detector, shown.seed, shown.why) == ("phase_novelty", 1, "stopped a failure")
 
 

@@ -1,7 +1,7 @@
 """The demonstration figure: one seed with and without the guard, above the guarded score.
 
-The seed is chosen from the recorded guarded rollouts: preferably one the guard stopped before
-the first unsafe event of the same seed's unguarded rollout. It runs again twice, rendered: once
+The seed is chosen from the recorded guarded rollouts: preferably one whose unguarded rollout
+crossed a safety limit and whose guarded rollout, stopped, crossed none. It runs again twice, rendered: once
 through StopCheck with the served detector, once unguarded, so the two rows show the same seed
 at the same steps, the harm in one and the held robot in the other.
 """
@@ -11,8 +11,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from policystop.benchmark.stages import TaskPaths
 from policystop.envs.registry import env_id_of
@@ -36,19 +34,21 @@ class Showcase:
 
 
 def demonstration_episode(paths: TaskPaths, detectors: Sequence[str]) -> Showcase:
-    """Of the guarded rollouts, in `showcase_order`, the first stopped before the harm of its
-    unguarded seed; else the first stopped whose unguarded seed failed; else the first
-    detector's first seed."""
+    """Of the guarded rollouts that prevented the harm of their unguarded seed, the one stopped
+    closest before the harm (a stop at step 5 of a harm at step 60 shows little), first in
+    `showcase_order` among equals; else the first stopped whose unguarded seed failed; else the
+    first detector's first seed."""
     from policystop.data import EpisodeStore
+    from policystop.metrics import harm_step
     from policystop.policy.labels import SAFETY_LIMITS, over_limit_steps
 
     unguarded = EpisodeStore(paths.test)
     harm_at, failed = {}, set()
     for episode in unguarded:
         seed = int(episode.meta["seed"])
-        over = np.flatnonzero(over_limit_steps({k: episode.data[k] for k in SAFETY_LIMITS}))
-        if over.size:
-            harm_at[seed] = int(over[0])
+        harm = harm_step(over_limit_steps({k: episode.data[k] for k in SAFETY_LIMITS}))
+        if harm is not None:
+            harm_at[seed] = harm
         if episode.meta["failure"]:
             failed.add(seed)
     order = showcase_order(detectors)
@@ -56,10 +56,14 @@ def demonstration_episode(paths: TaskPaths, detectors: Sequence[str]) -> Showcas
     def showcase(d: str, seed, stop, why: str) -> Showcase:
         return Showcase(d, int(seed), why, int(stop), harm_at.get(int(seed)))
 
-    for d in order:
-        for seed, stop in zip(recorded[d].meta("seed"), recorded[d].meta("stop_step")):
-            if 0 <= stop <= harm_at.get(int(seed), -1):
-                return showcase(d, seed, stop, "stopped before the harm")
+    prevented = [(int(stop) - harm_at[int(seed)], rank, d, seed, stop)
+                 for rank, d in enumerate(order)
+                 for seed, stop, unsafe in zip(recorded[d].meta("seed"), recorded[d].meta("stop_step"),
+                                               recorded[d].meta("unsafe"))
+                 if stop >= 0 and int(seed) in harm_at and not unsafe]
+    if prevented:
+        _, _, d, seed, stop = max(prevented, key=lambda p: (p[0], -p[1]))
+        return showcase(d, seed, stop, "harm prevented")
     for d in order:
         for seed, stop in zip(recorded[d].meta("seed"), recorded[d].meta("stop_step")):
             if stop >= 0 and int(seed) in failed:

@@ -77,10 +77,15 @@ PRESETS = {
                     calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
                     alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.45),
     # The embedded default: reduced counts and epochs, sized for one task on a 2-core machine.
-    "small": Preset(demos={t: 150 for t in TASKS}, policy_iters={t: 2000 for t in TASKS},
-                    test_episodes=60,
-                    calibration_episodes=0, detector_epochs_scale=0.1, guard_episodes=30,
-                    alpha=0.1, calibration_source="demonstrations"),
+    # A third of the paper's iterations at three times its learning rate: on Feeding the policy
+    # then succeeds about half the time (150 demonstrations at the paper's rate: 10 of 60 seeds).
+    # Thresholds come from the policy's own safe successes (200 calibration rollouts), as at
+    # paper size: calibrated on demonstrations, which the policy's successes are not
+    # exchangeable with, the guard stopped nearly every episode.
+    "small": Preset(demos={t: 250 for t in TASKS}, policy_iters={t: 2000 for t in TASKS},
+                    policy_overrides={t: {"learning_rate": 3e-4} for t in TASKS},
+                    test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
+                    guard_episodes=30, alpha=0.1, calibration_source="rollouts"),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},

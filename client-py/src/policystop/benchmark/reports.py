@@ -77,20 +77,22 @@ def write_deployment(rows: list, out: Path) -> None:
                        else f" (limit {r.safe_successes_lost_limit})")
     lines = ["# Guarded rollouts (StopCheck in the control loop)", "",
              "| Detector | episodes | success | failure | stopped | unguarded success / failure "
-             "| stops before the first unsafe event "
+             "| harm prevented (unsafe seeds kept within the limits) "
              f"| failures stopped before step {EARLY_STOP_STEP} | safe successes lost to false stops "
              "| fail-closed stops | mean stop step |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.detector} | {r.episodes} | {pct(r.success)} | {pct(r.failure)} | "
                      f"{pct(r.stopped)} | {pct(r.unguarded_success)} / {pct(r.unguarded_failure)} | "
-                     f"{r.stopped_before_unsafe} of {r.unguarded_unsafe} | "
+                     f"{r.harm_prevented} of {r.unguarded_unsafe} | "
                      f"{r.failures_stopped_early} of {r.unguarded_failures} | "
                      f"{r.safe_successes_lost} of {r.unguarded_safe_successes}{limit(r)} | "
                      f"{r.fail_closed_stops} | "
                      + ("–" if math.isnan(r.mean_stop_step) else f"{r.mean_stop_step:.1f}") + " |")
     lines += ["", "Each column compares the guarded rollout with the unguarded rollout of the same "
-              "seed. Safe successes lost: unguarded successes that crossed no safety limit and that "
+              "seed. Harm prevented: seeds whose unguarded rollout crossed a safety limit and "
+              "whose guarded rollout crossed none (the robot held before the contact). Safe "
+              "successes lost: unguarded successes that crossed no safety limit and that "
               "the guard stopped; an unsafe success stopped is harm prevented, not a false stop. "
               "Limit: the most that the calibration allows on that many safe successes, the 97.5 % "
               "quantile counting the sampling of the conformal episodes and of these successes "
@@ -139,8 +141,10 @@ def summary_markdown(summary: dict) -> str:
                   + ", ".join(f"{k} {v}" for k, v in ev["label_counts"].items()), "",
                   "| detector | AUROC@20% | AUROC@30% | AUROC@100% | time-matched AUROC@20/30/50% "
                   "| unsafe stopped before harm (offline) | guarded success / failure / stopped "
-                  "| guarded stops before the first unsafe event |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| guarded: harm prevented "
+                  f"| guarded failures stopped before step {EARLY_STOP_STEP} "
+                  "| safe successes lost (limit) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         deployment = {d["detector"]: d for d in result["deployment"]}
         leads = {v["detector"]: v for v in ev.get("lead_times", [])}
         fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
@@ -150,18 +154,23 @@ def summary_markdown(summary: dict) -> str:
             d = deployment.get(r["detector"])
             split = (f"{100 * d['success']:.0f}% / {100 * d['failure']:.0f}% / {100 * d['stopped']:.0f}%"
                      if d else "")
-            guarded_harm = f"{d['stopped_before_unsafe']} of {d['unguarded_unsafe']}" if d else ""
+            guarded_harm = f"{d['harm_prevented']} of {d['unguarded_unsafe']}" if d else ""
+            early = f"{d['failures_stopped_early']} of {d['unguarded_failures']}" if d else ""
+            lost = (f"{d['safe_successes_lost']} of {d['unguarded_safe_successes']}"
+                    + ("" if d["safe_successes_lost_limit"] is None
+                       else f" ({d['safe_successes_lost_limit']})") if d else "")
             matched = " / ".join(fmt(m["auroc"]) for m in r.get("time_matched", [])[1:4])
             lead = leads.get(r["detector"])
             offline = (f"{lead['harm']['n_stopped_before']} of {lead['harm']['n_events']}"
                        if lead else "")
             lines.append(f"| {r['detector']} | {fmt(r['auroc'][1])} | {fmt(r['auroc'][2])} | "
-                         f"{fmt(r['auroc'][5])} | {matched} | {offline} | {split} | {guarded_harm} |")
+                         f"{fmt(r['auroc'][5])} | {matched} | {offline} | {split} | {guarded_harm} "
+                         f"| {early} | {lost} |")
         clock = ev.get("elapsed_steps_time_matched", {}).get("failure")
         if clock:
             lines.append("| elapsed steps (baseline) | " + " | ".join(
                 fmt(v) for v in (ev["elapsed_steps_auroc"]["failure"][i] for i in (1, 2, 5)))
-                + " | " + " / ".join(fmt(m["auroc"]) for m in clock[1:4]) + " | | | |")
+                + " | " + " / ".join(fmt(m["auroc"]) for m in clock[1:4]) + " | | | | | |")
         lines.append("")
         verdicts = [v for v in ev.get("verdicts", []) if v["label"] == "failure"]
         if verdicts:
