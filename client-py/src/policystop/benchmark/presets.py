@@ -96,7 +96,10 @@ PRESETS = {
                     # Scratch itch executes 2 planned actions per call (closer to contact
                     # feedback; the study's Feeding policy also executed 2).
                     policy_overrides={"scratch_itch": {"n_action_steps": 2}},
-                    test_episodes=200, calibration_episodes=100,
+                    # Only safe successes calibrate: on Feeding 34 of 100 calibration rollouts
+                    # were, short of the 38 that alpha 0.05 needs (19 conformal) and of the 41
+                    # the combination's alpha/2 needs (39 conformal), hence 200.
+                    test_episodes=200, calibration_episodes=200,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
                     calibration_source="rollouts"),
 }
