@@ -264,9 +264,10 @@ def time_matched_difference(episode_scores_a: Sequence[np.ndarray],
 
 def harm_step(over_limit: Sequence[bool]) -> int | None:
     """The step at which harm happens: the first step whose signals, recorded after its action,
-    are over a safety limit. Withholding that step's action is too late: the contact is under way
-    (the guarded rollouts stopped at this very step still crossed the limit), so only a stop at
-    an earlier step counts as before the harm."""
+    are over a safety limit. Withholding that step's action is mostly too late, the contact being
+    under way (on the embedded default all 5 guarded rollouts stopped at this step still crossed
+    the limit), so offline only a stop at an earlier step counts as before the harm; the guarded
+    deployment table measures what a stop prevented."""
     hits = np.flatnonzero(np.asarray(over_limit, dtype=bool))
     return int(hits[0]) if hits.size else None
 
