@@ -174,6 +174,7 @@ async fn run(cli: &Cli) -> anyhow::Result<Value> {
                 detector: detector.clone(),
                 obs_dim: info.obs_dim as usize,
                 act_dim: info.act_dim as usize,
+                plan_len: plan_len(&info),
                 steps: *steps,
                 episodes: *episodes,
                 rate_hz: *rate_hz,
@@ -222,11 +223,18 @@ impl Values {
     }
 }
 
+/// Values of one step's plan for a detector that declares one (0: it needs none). The load
+/// generator sends zeros: what a plan holds does not change what scoring it costs.
+fn plan_len(info: &pb::DetectorInfo) -> usize {
+    info.plan_steps as usize * info.act_dim as usize
+}
+
 #[derive(Clone)]
 struct SessionSpec {
     detector: String,
     obs_dim: usize,
     act_dim: usize,
+    plan_len: usize,
     steps: usize,
     episodes: usize,
     rate_hz: f64,
@@ -367,6 +375,7 @@ async fn run_episode(
                 index: index as u32,
                 observation: values.vec(spec.obs_dim),
                 action: values.vec(spec.act_dim),
+                planned_actions: vec![0.0; spec.plan_len],
             })),
         };
         let sent = Instant::now();
@@ -475,6 +484,7 @@ async fn score_episodes(
             length: steps as u32,
             observations: values.vec(steps * obs_dim),
             actions: values.vec(steps * act_dim),
+            planned_actions: vec![0.0; steps * plan_len(info)],
         })
         .collect();
     let requests: Vec<pb::ScoreEpisodesRequest> = test_set
@@ -561,6 +571,7 @@ async fn memory(
         detector: info.name.clone(),
         obs_dim: info.obs_dim as usize,
         act_dim: info.act_dim as usize,
+        plan_len: plan_len(info),
         steps,
         episodes: 1,
         rate_hz: 0.0,
@@ -597,7 +608,7 @@ async fn memory(
         let _ = t.await;
     }
     let errors = failures.lock().unwrap_or_else(|p| p.into_inner()).clone();
-    let buffered_kib = (steps * (spec.obs_dim + spec.act_dim) * 4) as f64 / 1024.0;
+    let buffered_kib = (steps * (spec.obs_dim + spec.act_dim + spec.plan_len) * 4) as f64 / 1024.0;
     let per_session = (held as f64 - before as f64) / sessions as f64;
     Ok(json!({
         "mode": "memory",
@@ -644,6 +655,7 @@ async fn hold_session(
                 index: index as u32,
                 observation: values.vec(spec.obs_dim),
                 action: values.vec(spec.act_dim),
+                planned_actions: vec![0.0; spec.plan_len],
             })),
         })
         .await?;

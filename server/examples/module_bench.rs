@@ -22,7 +22,8 @@ fn main() -> anyhow::Result<()> {
     tch::set_num_threads(1);
     let _g = tch::no_grad_guard();
     let d = load_bundle("b", &dir)?;
-    let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_dim, d.manifest.max_horizon);
+    // act rows as the module reads them: the action, then its plan where the bundle declares one
+    let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_width(), d.manifest.max_horizon);
     let mut samples = Vec::new();
     let (mut early, mut late) = (Vec::new(), Vec::new());
     let mut first = Vec::new();

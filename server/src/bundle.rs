@@ -13,6 +13,9 @@ use crate::scoring::{self, ScoringModule};
 
 pub const SCHEMA_VERSION: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
+/// Most planned actions per step a bundle may declare: a diffusion policy's chunk is 8-16 long,
+/// and every buffered step of every session holds its plan.
+pub const MAX_PLAN_STEPS: usize = 64;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -55,6 +58,10 @@ pub struct Manifest {
     pub module_sha256: String,
     pub torch_version: String,
     pub calibration: Option<Calibration>,
+    /// Rows of the policy's planned chunk the module reads with every step; 0 (older bundles):
+    /// none.
+    #[serde(default)]
+    pub plan_steps: usize,
 }
 
 impl Manifest {
@@ -75,6 +82,12 @@ impl Manifest {
         }
         if self.obs_dim == 0 || self.act_dim == 0 || self.max_horizon == 0 {
             return invalid("obs_dim, act_dim and max_horizon must be >= 1".into());
+        }
+        if self.plan_steps > MAX_PLAN_STEPS {
+            return invalid(format!("plan_steps {} outside 0..={MAX_PLAN_STEPS}", self.plan_steps));
+        }
+        if self.act_dim.checked_mul(1 + self.plan_steps).is_none() {
+            return invalid(format!("act_dim {} x (1 + plan_steps {}) overflows", self.act_dim, self.plan_steps));
         }
         // The module must sit inside the bundle directory: no paths, no parent references.
         if self.module_file.is_empty()
@@ -113,6 +126,16 @@ impl Manifest {
     pub fn threshold(&self, index: usize) -> Option<f32> {
         self.calibration.as_ref().and_then(|c| c.thresholds.get(index).copied())
     }
+
+    /// Values of one step's planned chunk (`plan_steps x act_dim`; 0: the module reads none).
+    pub fn plan_width(&self) -> usize {
+        self.act_dim * self.plan_steps
+    }
+
+    /// Width of one row of the module's `act` input: the executed action, then its plan.
+    pub fn act_width(&self) -> usize {
+        self.act_dim + self.plan_width()
+    }
 }
 
 #[cfg(test)]
@@ -138,7 +161,13 @@ impl Manifest {
                 thresholds,
                 n_conformal: Some(10),
             }),
+            plan_steps: 0,
         }
+    }
+
+    /// The same manifest for a module that reads `plan_steps` planned actions with every step.
+    pub fn with_plan_steps(self, plan_steps: usize) -> Self {
+        Manifest { plan_steps, ..self }
     }
 }
 
@@ -218,7 +247,7 @@ pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
         return Err(BundleError::HashMismatch { expected: manifest.module_sha256.clone(), actual });
     }
     let module = tch::CModule::load_data(&mut Cursor::new(bytes)).map_err(BundleError::Load)?;
-    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_dim);
+    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width());
     scoring::warm_up(&module, manifest.max_horizon)?;
     Ok(Detector { name: name.to_owned(), manifest, module: Arc::new(module) })
 }
@@ -278,6 +307,23 @@ mod tests {
                 .unwrap_err();
             assert!(err.to_string().contains(&format!("n_conformal {bad} outside 1..=20")), "{err}");
         }
+    }
+
+    #[test]
+    fn plan_steps_default_to_none_and_widen_the_modules_act_rows() {
+        let older = Manifest::parse(&manifest_json(""), Path::new("m")).unwrap();
+        assert_eq!((older.plan_steps, older.plan_width(), older.act_width()), (0, 0, 2));
+        let m = Manifest::parse(&manifest_json(r#", "plan_steps": 3"#), Path::new("m")).unwrap();
+        assert_eq!((m.plan_steps, m.plan_width(), m.act_width()), (3, 6, 8));
+        assert!(Manifest::parse(&manifest_json(r#", "plan_steps": 64"#), Path::new("m")).is_ok());
+        let err = Manifest::parse(&manifest_json(r#", "plan_steps": 65"#), Path::new("m")).unwrap_err();
+        assert!(err.to_string().contains("plan_steps 65 outside 0..=64"), "{err}");
+        assert!(matches!(
+            Manifest::parse(&manifest_json(r#", "plan_steps": -1"#), Path::new("m")),
+            Err(BundleError::ManifestSyntax { .. })
+        ));
+        let huge = manifest_json(r#", "plan_steps": 2"#).replace(r#""act_dim": 2"#, &format!(r#""act_dim": {}"#, usize::MAX / 2));
+        assert!(matches!(Manifest::parse(&huge, Path::new("m")), Err(BundleError::ManifestInvalid(_))));
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crate::pb;
 
 impl From<pb::Step> for Step {
     fn from(step: pb::Step) -> Self {
-        Step { index: step.index, observation: step.observation, action: step.action }
+        Step { index: step.index, observation: step.observation, action: step.action, planned_actions: step.planned_actions }
     }
 }
 
@@ -20,6 +20,7 @@ impl From<StopReason> for pb::StopReason {
             StopReason::StepOutOfOrder => pb::StopReason::StepOutOfOrder,
             StopReason::HorizonExceeded => pb::StopReason::HorizonExceeded,
             StopReason::DetectorFailure => pb::StopReason::DetectorFailure,
+            StopReason::MissingInput => pb::StopReason::MissingInput,
         }
     }
 }
@@ -67,6 +68,7 @@ pub fn detector_info(d: &Detector) -> pb::DetectorInfo {
         module_sha256: m.module_sha256.clone(),
         torch_version: m.torch_version.clone(),
         schema_version: m.schema_version,
+        plan_steps: m.plan_steps as u32,
     }
 }
 

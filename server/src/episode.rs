@@ -13,6 +13,9 @@ pub struct Step {
     pub observation: Vec<f32>,
     /// The executed action, `act_dim` values.
     pub action: Vec<f32>,
+    /// The policy's planned chunk at this step, `plan_steps x act_dim` values where the detector
+    /// declares a plan; read by nothing otherwise.
+    pub planned_actions: Vec<f32>,
 }
 
 /// Why the policy must stop.
@@ -24,6 +27,7 @@ pub enum StopReason {
     StepOutOfOrder,
     HorizonExceeded,
     DetectorFailure,
+    MissingInput,
 }
 
 /// The first stop of a session: it latches, and every later decision carries it.
@@ -70,13 +74,20 @@ pub fn stops(score: f32, threshold: f32) -> bool {
     score > threshold || !score.is_finite()
 }
 
+/// The protocol's name of the plan, in a step and in an episode alike.
+pub const PLANNED_ACTIONS: &str = "planned_actions";
+
 /// The first input check that failed, for a step or a whole episode.
 #[derive(Debug, Clone, PartialEq)]
 pub enum InvalidInput {
     /// `field` has `got` values where `rows` steps of `dim` values belong.
     Shape { field: &'static str, got: usize, rows: usize, dim: usize },
-    /// `field[row][column]` is NaN or infinite.
-    NonFinite { field: &'static str, row: usize, column: usize },
+    /// The value of step `row` at `at` within the step (its column; for a plan, its row and
+    /// column) is NaN or infinite.
+    NonFinite { field: &'static str, row: usize, at: Vec<usize> },
+    /// `detector` reads the policy's planned chunk, `plan_steps x act_dim` values, with every
+    /// step, and none was sent.
+    MissingPlan { detector: String, plan_steps: usize, act_dim: usize },
 }
 
 impl InvalidInput {
@@ -84,22 +95,65 @@ impl InvalidInput {
         match self {
             InvalidInput::Shape { .. } => StopReason::InvalidShape,
             InvalidInput::NonFinite { .. } => StopReason::NonFiniteInput,
+            InvalidInput::MissingPlan { .. } => StopReason::MissingInput,
         }
     }
 }
 
+/// `[i][j]...`: a position as the messages name it.
+pub fn subscript(at: &[usize]) -> String {
+    at.iter().map(|i| format!("[{i}]")).collect()
+}
+
 /// The input rule of both RPCs, field by field in the order given: each field `(name, values,
-/// dim)` holds exactly `rows` steps of `dim` values, row-major, all of them finite.
-pub fn check_inputs(fields: [(&'static str, &[f32], usize); 2], rows: usize) -> Result<(), InvalidInput> {
-    for (field, values, dim) in fields {
+/// shape)` holds exactly `rows` steps of one `shape` each (`[dim]`, or `[plan_steps, act_dim]`
+/// for a plan), row-major, all of them finite.
+pub fn check_inputs<const N: usize>(fields: [(&'static str, &[f32], &[usize]); N], rows: usize) -> Result<(), InvalidInput> {
+    for (field, values, shape) in fields {
+        let dim: usize = shape.iter().product();
         if values.len() != rows * dim {
             return Err(InvalidInput::Shape { field, got: values.len(), rows, dim });
         }
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(InvalidInput::NonFinite { field, row: i / dim, column: i % dim });
+            let mut rest = i % dim;
+            let mut at = vec![0; shape.len()];
+            for (k, &extent) in shape.iter().enumerate().rev() {
+                at[k] = rest % extent;
+                rest /= extent;
+            }
+            return Err(InvalidInput::NonFinite { field, row: i / dim, at });
         }
     }
     Ok(())
+}
+
+/// The plan rule of both RPCs: a detector that declares `plan_steps` needs every step's planned
+/// chunk as much as its action, and its absence has a reason of its own, so that a client which
+/// never sends plans learns what it must add; a detector that declares none never reads one, so
+/// a plan sent to it is not checked (a client may always send its plan).
+pub fn check_plan(detector: &str, manifest: &Manifest, plans: &[f32], rows: usize) -> Result<(), InvalidInput> {
+    if manifest.plan_steps == 0 {
+        return Ok(());
+    }
+    if plans.is_empty() {
+        let (plan_steps, act_dim) = (manifest.plan_steps, manifest.act_dim);
+        return Err(InvalidInput::MissingPlan { detector: detector.to_owned(), plan_steps, act_dim });
+    }
+    check_inputs([(PLANNED_ACTIONS, plans, &[manifest.plan_steps, manifest.act_dim])], rows)
+}
+
+/// The module's `act` rows (docs/bundle-format.md) of checked inputs: each step's action, then
+/// its plan where the detector declares one.
+pub fn act_rows(manifest: &Manifest, actions: Vec<f32>, plans: &[f32]) -> Vec<f32> {
+    if manifest.plan_steps == 0 {
+        return actions;
+    }
+    actions
+        .chunks(manifest.act_dim)
+        .zip(plans.chunks(manifest.plan_width()))
+        .flat_map(|(action, plan)| action.iter().chain(plan))
+        .copied()
+        .collect()
 }
 
 /// Why ScoreEpisodes refuses an episode; the message names the episode's fields as the protocol
@@ -117,17 +171,32 @@ fn episode_input_detail(problem: &InvalidInput) -> String {
         InvalidInput::Shape { field, got, rows, dim } => {
             format!("{field} has {got} values, expected length {rows} x {dim}")
         }
-        InvalidInput::NonFinite { field, row, column } => format!("{field}[{row}][{column}] is NaN or infinite"),
+        InvalidInput::NonFinite { field, row, at } => format!("{field}[{row}]{} is NaN or infinite", subscript(at)),
+        InvalidInput::MissingPlan { detector, plan_steps, act_dim } => format!(
+            "detector `{detector}` needs {PLANNED_ACTIONS} with every step (the policy's planned chunk: \
+             {plan_steps} steps x {act_dim} values, row-major [length, {plan_steps}, {act_dim}]); this episode sent none"
+        ),
     }
 }
 
-/// Checks a whole episode of `length` steps for ScoreEpisodes: its length within the detector's
-/// horizon, then its inputs by the rule StopCheck applies to each step.
-pub fn check_episode(manifest: &Manifest, length: usize, observations: &[f32], actions: &[f32]) -> Result<(), InvalidEpisode> {
+/// An episode's inputs as ScoreEpisodes receives them, row-major.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeInputs<'a> {
+    pub length: usize,
+    pub observations: &'a [f32],
+    pub actions: &'a [f32],
+    pub planned_actions: &'a [f32],
+}
+
+/// Checks a whole episode for ScoreEpisodes: its length within the detector's horizon, then its
+/// inputs by the rules StopCheck applies to each step.
+pub fn check_episode(detector: &str, manifest: &Manifest, episode: EpisodeInputs) -> Result<(), InvalidEpisode> {
+    let EpisodeInputs { length, observations, actions, planned_actions } = episode;
     if length == 0 || length > manifest.max_horizon {
         return Err(InvalidEpisode::Length { length, max_horizon: manifest.max_horizon });
     }
-    check_inputs([("observations", observations, manifest.obs_dim), ("actions", actions, manifest.act_dim)], length)
+    check_inputs([("observations", observations, &[manifest.obs_dim]), ("actions", actions, &[manifest.act_dim])], length)
+        .and_then(|()| check_plan(detector, manifest, planned_actions, length))
         .map_err(InvalidEpisode::Input)
 }
 
@@ -169,17 +238,55 @@ mod tests {
         Manifest::for_tests(3, 1, 4, Aggregation::RunningMax, thresholds)
     }
 
+    fn inputs<'a>(length: usize, observations: &'a [f32], actions: &'a [f32], planned_actions: &'a [f32]) -> EpisodeInputs<'a> {
+        EpisodeInputs { length, observations, actions, planned_actions }
+    }
+
     #[test]
     fn episode_problems_name_the_episode_fields_by_row_and_column() {
         let m = manifest(None);
-        let problem = |length: usize, obs: &[f32], act: &[f32]| check_episode(&m, length, obs, act).unwrap_err().to_string();
+        let problem = |length: usize, obs: &[f32], act: &[f32]| check_episode("d", &m, inputs(length, obs, act, &[])).unwrap_err().to_string();
         assert_eq!(problem(0, &[], &[]), "length 0 outside 1..=4");
         assert_eq!(problem(5, &[0.0; 15], &[0.0; 5]), "length 5 outside 1..=4");
         assert_eq!(problem(2, &[0.0; 5], &[0.0; 2]), "observations has 5 values, expected length 2 x 3");
         assert_eq!(problem(2, &[0.0; 6], &[0.0; 3]), "actions has 3 values, expected length 2 x 1");
         assert_eq!(problem(2, &[0.0, 0.0, 0.0, 0.0, f32::NAN, 0.0], &[0.0; 2]), "observations[1][1] is NaN or infinite");
         assert_eq!(problem(2, &[0.0; 6], &[0.0, f32::INFINITY]), "actions[1][0] is NaN or infinite");
-        assert_eq!(check_episode(&m, 2, &[0.0; 6], &[0.0; 2]), Ok(()));
+        assert_eq!(check_episode("d", &m, inputs(2, &[0.0; 6], &[0.0; 2], &[])), Ok(()));
+    }
+
+    #[test]
+    fn an_episode_for_a_planning_detector_needs_every_steps_plan() {
+        let m = manifest(None).with_plan_steps(2); // obs 3, act 1: a plan is 2 x 1 per step
+        let (obs, act) = ([0.0; 6], [0.0; 2]);
+        let check = |plans: &[f32]| check_episode("planner", &m, inputs(2, &obs, &act, plans));
+        assert_eq!(check(&[0.0; 4]), Ok(()));
+        let missing = check(&[]).unwrap_err();
+        assert_eq!(missing, InvalidEpisode::Input(InvalidInput::MissingPlan { detector: "planner".into(), plan_steps: 2, act_dim: 1 }));
+        assert_eq!(
+            missing.to_string(),
+            "detector `planner` needs planned_actions with every step (the policy's planned chunk: 2 steps x 1 values, \
+             row-major [length, 2, 1]); this episode sent none"
+        );
+        assert_eq!(check(&[0.0; 3]).unwrap_err().to_string(), "planned_actions has 3 values, expected length 2 x 2");
+        assert_eq!(check(&[0.0, 0.0, f32::NAN, 0.0]).unwrap_err().to_string(), "planned_actions[1][0][0] is NaN or infinite");
+        // observations and actions are checked first, as before
+        let bad_obs = check_episode("planner", &m, inputs(2, &obs[..5], &act, &[]));
+        assert!(matches!(bad_obs, Err(InvalidEpisode::Input(InvalidInput::Shape { field: "observations", .. }))));
+        // a detector without a plan ignores whatever comes
+        let plain = manifest(None);
+        assert_eq!(check_episode("d", &plain, inputs(2, &obs, &act, &[f32::NAN; 5])), Ok(()));
+        assert_eq!(act_rows(&plain, act.to_vec(), &[f32::NAN; 5]), act.to_vec(), "and does not store it");
+    }
+
+    #[test]
+    fn act_rows_put_each_steps_plan_after_its_action() {
+        let m = Manifest::for_tests(1, 2, 4, Aggregation::RunningMax, None).with_plan_steps(2);
+        let actions = vec![1.0, 2.0, 3.0, 4.0];
+        let plans = [10.0, 11.0, 12.0, 13.0, 30.0, 31.0, 32.0, 33.0];
+        let rows = act_rows(&m, actions, &plans);
+        assert_eq!(rows, vec![1.0, 2.0, 10.0, 11.0, 12.0, 13.0, 3.0, 4.0, 30.0, 31.0, 32.0, 33.0]);
+        assert_eq!(rows.len(), 2 * m.act_width());
     }
 
     #[test]
@@ -196,10 +303,14 @@ mod tests {
     fn inputs_are_checked_field_by_field_shape_before_values() {
         let obs = [0.0, 1.0, 2.0, f32::NAN];
         let act = [0.0, 1.0];
-        assert_eq!(check_inputs([("o", &obs, 2), ("a", &act, 1)], 2), Err(InvalidInput::NonFinite { field: "o", row: 1, column: 1 }));
-        assert_eq!(check_inputs([("o", &obs[..2], 2), ("a", &[f32::NAN], 1)], 2), Err(InvalidInput::Shape { field: "o", got: 2, rows: 2, dim: 2 }));
-        assert_eq!(check_inputs([("o", &obs[..2], 2), ("a", &[f32::INFINITY], 1)], 1), Err(InvalidInput::NonFinite { field: "a", row: 0, column: 0 }));
-        assert_eq!(check_inputs([("o", &obs[..2], 2), ("a", &act[..1], 1)], 1), Ok(()));
+        assert_eq!(check_inputs([("o", &obs, &[2]), ("a", &act, &[1])], 2), Err(InvalidInput::NonFinite { field: "o", row: 1, at: vec![1] }));
+        assert_eq!(check_inputs([("o", &obs[..2], &[2]), ("a", &[f32::NAN], &[1])], 2), Err(InvalidInput::Shape { field: "o", got: 2, rows: 2, dim: 2 }));
+        assert_eq!(check_inputs([("o", &obs[..2], &[2]), ("a", &[f32::INFINITY], &[1])], 1), Err(InvalidInput::NonFinite { field: "a", row: 0, at: vec![0] }));
+        assert_eq!(check_inputs([("o", &obs[..2], &[2]), ("a", &act[..1], &[1])], 1), Ok(()));
+        // a field of several rows per step names the row within the step too
+        let plans = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0];
+        assert_eq!(check_inputs([("p", &plans, &[3, 2])], 2), Err(InvalidInput::NonFinite { field: "p", row: 1, at: vec![0, 1] }));
+        assert_eq!(check_inputs([("p", &plans[..11], &[3, 2])], 2), Err(InvalidInput::Shape { field: "p", got: 11, rows: 2, dim: 6 }));
     }
 
     #[test]

@@ -7,8 +7,9 @@ use tch::{Kind, Tensor};
 
 use crate::error::InferenceError;
 
-/// A batch in the module contract's layout: `obs [B,T,Do]`, `act [B,T,Da]` row-major, zero
-/// padded past each episode's length. For a streaming module's `score_step`, each row is the
+/// A batch in the module contract's layout: `obs [B,T,Do]`, `act [B,T,Da]` row-major (`Da` the
+/// module's act width: the action, then its plan where the bundle declares one), zero padded
+/// past each episode's length. For a streaming module's `score_step`, each row is the
 /// last W steps of a prefix (zero padded before step 0), `lengths` the prefix lengths and
 /// `state` the states after the previous steps `[B,S]`; `state` is empty otherwise.
 #[derive(Debug, Clone)]
@@ -44,19 +45,19 @@ impl Batch {
     }
 
     /// Stacks single episodes of (possibly) different lengths into one zero-padded batch.
-    pub fn stack(parts: &[&Batch], obs_dim: usize, act_dim: usize) -> Batch {
+    pub fn stack(parts: &[&Batch], obs_dim: usize, act_width: usize) -> Batch {
         let steps = parts.iter().map(|p| p.steps).max().unwrap_or(0);
         let rows: usize = parts.iter().map(|p| p.size()).sum();
         let mut obs = vec![0.0; rows * steps * obs_dim];
-        let mut act = vec![0.0; rows * steps * act_dim];
+        let mut act = vec![0.0; rows * steps * act_width];
         let mut lengths = Vec::with_capacity(rows);
         let mut state = Vec::new();
         let mut row = 0;
         for part in parts {
             for b in 0..part.size() {
-                let (o, a) = (part.steps * obs_dim, part.steps * act_dim);
+                let (o, a) = (part.steps * obs_dim, part.steps * act_width);
                 obs[row * steps * obs_dim..][..o].copy_from_slice(&part.obs[b * o..][..o]);
-                act[row * steps * act_dim..][..a].copy_from_slice(&part.act[b * a..][..a]);
+                act[row * steps * act_width..][..a].copy_from_slice(&part.act[b * a..][..a]);
                 lengths.push(part.lengths[b]);
                 row += 1;
             }
@@ -91,7 +92,8 @@ pub struct Scored {
 pub struct ScoringModule {
     module: tch::CModule,
     obs_dim: usize,
-    act_dim: usize,
+    /// Values per row of `act`: the manifest's `act_width()`.
+    act_width: usize,
     receptive_field: Option<usize>,
     stream: Option<StreamSpec>,
     /// An optional method that returned something unusable; warm-up refuses the bundle.
@@ -102,7 +104,7 @@ impl ScoringModule {
     /// Wraps a loaded module; reads its optional streaming extensions (docs/bundle-format.md):
     /// `receptive_field()`, how many trailing steps `score_last` needs, or `stream_spec()`, the
     /// window and state size of `score_step`.
-    pub fn new(module: tch::CModule, obs_dim: usize, act_dim: usize) -> Self {
+    pub fn new(module: tch::CModule, obs_dim: usize, act_width: usize) -> Self {
         use tch::IValue::{Int, Tuple};
         let mut bad_extension = None;
         // no such method: bundles without the extension
@@ -136,7 +138,7 @@ impl ScoringModule {
         if receptive_field.is_some() && stream.is_some() {
             bad_extension = Some("the module declares both receptive_field() and stream_spec(): one or the other".into());
         }
-        ScoringModule { module, obs_dim, act_dim, receptive_field, stream, bad_extension }
+        ScoringModule { module, obs_dim, act_width, receptive_field, stream, bad_extension }
     }
 
     /// Declares a stream as if the module had `stream_spec()`: for tests of the session logic,
@@ -166,15 +168,15 @@ impl ScoringModule {
         self.obs_dim
     }
 
-    pub fn act_dim(&self) -> usize {
-        self.act_dim
+    pub fn act_width(&self) -> usize {
+        self.act_width
     }
 
     fn inputs(&self, batch: &Batch) -> [Tensor; 3] {
         let (b, t) = (batch.size() as i64, batch.steps as i64);
         [
             Tensor::from_slice(&batch.obs).view([b, t, self.obs_dim as i64]),
-            Tensor::from_slice(&batch.act).view([b, t, self.act_dim as i64]),
+            Tensor::from_slice(&batch.act).view([b, t, self.act_width as i64]),
             Tensor::from_slice(&batch.lengths),
         ]
     }
@@ -256,7 +258,7 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
     if let Some(problem) = &module.bad_extension {
         return Err(InferenceError::BadExtension(problem.clone()));
     }
-    let (od, ad) = (module.obs_dim, module.act_dim);
+    let (od, ad) = (module.obs_dim, module.act_width);
     let (obs, act) = (pseudo_random(max_horizon * od, 0x2545_F491_4F6C_DD1D), pseudo_random(max_horizon * ad, 0x9E37_79B9_7F4A_7C15));
     if let Some(window) = module.receptive_field.filter(|&w| w < max_horizon) {
         let full = module.score_last(&Batch::single(obs.clone(), act.clone(), max_horizon))?[0];
@@ -288,7 +290,7 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
     for steps in [1.min(max_horizon), max_horizon] {
         let batch = Batch::single(
             vec![0.0; steps * module.obs_dim],
-            vec![0.0; steps * module.act_dim],
+            vec![0.0; steps * module.act_width],
             steps,
         );
         let last = module.score_last(&batch)?;

@@ -133,7 +133,7 @@ async fn load_detectors(models_dir: PathBuf, state: Arc<ServiceState>, health: H
             LoadOutcome::Loaded(d) => {
                 let m = &d.manifest;
                 info!(detector = %d.name, kind = %m.kind, obs_dim = m.obs_dim, act_dim = m.act_dim,
-                      max_horizon = m.max_horizon, calibrated = m.calibration.is_some(),
+                      plan_steps = m.plan_steps, max_horizon = m.max_horizon, calibrated = m.calibration.is_some(),
                       sha256 = %m.module_sha256, "bundle loaded");
                 health.set_detector_serving(&d.name).await;
                 detectors.insert(d.name.clone(), d);

@@ -16,7 +16,7 @@ use tracing::{debug, info, warn};
 use crate::bundle::Detector;
 use crate::config::SessionConfig;
 use crate::convert::{self, detector_info};
-use crate::episode::{check_episode, score_episode, Step};
+use crate::episode::{act_rows, check_episode, score_episode, EpisodeInputs, Step};
 use crate::error::{OpenError, ScoreError};
 use crate::inference::InferencePool;
 use crate::metrics;
@@ -273,8 +273,16 @@ async fn score_episodes(
         .ok_or_else(|| ScoreError::UnknownDetector(request.detector.clone()))?;
     let m = &detector.manifest;
     for (index, episode) in request.episodes.iter().enumerate() {
-        check_episode(m, episode.length as usize, &episode.observations, &episode.actions).map_err(|problem| {
-            ScoreError::BadEpisode { index, id: episode.episode_id.clone(), problem: problem.to_string() }
+        let inputs = EpisodeInputs {
+            length: episode.length as usize,
+            observations: &episode.observations,
+            actions: &episode.actions,
+            planned_actions: &episode.planned_actions,
+        };
+        check_episode(&detector.name, m, inputs).map_err(|problem| ScoreError::BadEpisode {
+            index,
+            id: episode.episode_id.clone(),
+            problem: problem.to_string(),
         })?;
     }
     let n = request.episodes.len();
@@ -282,9 +290,10 @@ async fn score_episodes(
         let detector = Arc::clone(&detector);
         async move {
             let steps = episode.length as usize;
+            let act = act_rows(&detector.manifest, episode.actions, &episode.planned_actions);
             let raw = state
                 .pool
-                .score_all(Arc::clone(&detector.module), Batch::single(episode.observations, episode.actions, steps))
+                .score_all(Arc::clone(&detector.module), Batch::single(episode.observations, act, steps))
                 .await
                 .map_err(|source| ScoreError::Inference { index, id: episode.episode_id.clone(), source })?;
             Ok::<_, ScoreError>(convert::episode_scores(episode.episode_id, score_episode(&detector.manifest, &raw)))

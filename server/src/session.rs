@@ -5,7 +5,7 @@ use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
 
 use crate::bundle::Detector;
-use crate::episode::{self, InvalidInput, Step, StepDecision, Stop, StopReason};
+use crate::episode::{self, InvalidInput, Step, StepDecision, Stop, StopReason, PLANNED_ACTIONS};
 use crate::error::{InferenceError, OpenError};
 use crate::metrics;
 use crate::scoring::{Batch, Scored};
@@ -37,9 +37,13 @@ impl Rejection {
             Rejection::Input(InvalidInput::Shape { field, got, dim, .. }) => {
                 format!("{field} has {got} values, the detector expects {dim}")
             }
-            Rejection::Input(InvalidInput::NonFinite { field, column, .. }) => {
-                format!("{field}[{column}] is NaN or infinite")
+            Rejection::Input(InvalidInput::NonFinite { field, at, .. }) => {
+                format!("{field}{} is NaN or infinite", episode::subscript(at))
             }
+            Rejection::Input(InvalidInput::MissingPlan { detector, plan_steps, act_dim }) => format!(
+                "detector `{detector}` needs {PLANNED_ACTIONS} with every step (the policy's planned chunk: \
+                 {plan_steps} steps x {act_dim} values); this step sent none"
+            ),
         }
     }
 }
@@ -48,7 +52,8 @@ pub struct Session {
     detector: Arc<Detector>,
     max_steps: usize,
     /// Buffered steps `first..len`, row-major: the whole prefix, or for a detector with a
-    /// receptive field or stream window W only the steps its next call can still need.
+    /// receptive field or stream window W only the steps its next call can still need. `act`
+    /// holds the module's rows: each action followed by its plan where the detector reads one.
     obs: Vec<f32>,
     act: Vec<f32>,
     first: usize,
@@ -124,7 +129,8 @@ impl Session {
             return Err(Rejection::HorizonExceeded { index: step.index, max_steps: self.max_steps });
         }
         let m = &self.detector.manifest;
-        episode::check_inputs([("observation", &step.observation, m.obs_dim), ("action", &step.action, m.act_dim)], 1)
+        episode::check_inputs([("observation", &step.observation, &[m.obs_dim]), ("action", &step.action, &[m.act_dim])], 1)
+            .and_then(|()| episode::check_plan(&self.detector.name, m, &step.planned_actions, 1))
             .map_err(Rejection::Input)
     }
 
@@ -133,7 +139,8 @@ impl Session {
     /// module its last W steps (zero padded before step 0) and the state. `None`: this step is
     /// not scored (`with_score_every`, or a lost stream); answer it with `record_unscored`.
     pub fn push(&mut self, step: &Step) -> Option<Batch> {
-        let (od, ad) = (self.detector.manifest.obs_dim, self.detector.manifest.act_dim);
+        let m = &self.detector.manifest;
+        let (od, ad) = (m.obs_dim, m.act_width());
         let window = self.detector.module.window();
         if let Some(w) = window {
             // keep at most 2W rows so the buffer stays small and trimming stays rare
@@ -147,6 +154,9 @@ impl Session {
         }
         self.obs.extend_from_slice(&step.observation);
         self.act.extend_from_slice(&step.action);
+        if m.plan_steps > 0 {
+            self.act.extend_from_slice(&step.planned_actions);
+        }
         self.len += 1;
         let index = self.len - 1;
         if let Some(spec) = self.detector.module.stream() {
@@ -348,21 +358,26 @@ mod tests {
     }
 
     fn detector_with(aggregation: Aggregation, thresholds: Vec<f32>, stream: Option<StreamSpec>) -> Arc<Detector> {
+        planning_detector(Manifest::for_tests(2, 1, thresholds.len(), aggregation, Some(thresholds)), stream)
+    }
+
+    fn planning_detector(manifest: Manifest, stream: Option<StreamSpec>) -> Arc<Detector> {
         let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
         let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
             .unwrap();
+        let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width());
         Arc::new(Detector {
             name: "d".into(),
-            manifest: Manifest::for_tests(2, 1, thresholds.len(), aggregation, Some(thresholds)),
+            manifest,
             module: Arc::new(match stream {
-                Some(spec) => ScoringModule::new(module, 2, 1).assume_stream(spec),
-                None => ScoringModule::new(module, 2, 1),
+                Some(spec) => module.assume_stream(spec),
+                None => module,
             }),
         })
     }
 
     fn step(index: u32, obs: Vec<f32>, act: Vec<f32>) -> Step {
-        Step { index, observation: obs, action: act }
+        Step { index, observation: obs, action: act, planned_actions: Vec::new() }
     }
 
     fn ok(index: u32) -> Step {
@@ -578,6 +593,75 @@ mod tests {
             let d = s.record_unscored(2);
             assert!(d.stop() && d.accepted && d.score.is_none() && d.detail.contains("lost at step 1"), "{d:?}");
         }
+    }
+
+    /// obs 2, act 1, plans of 2 steps: the module's act rows are 3 wide.
+    fn planning(stream: Option<StreamSpec>) -> Session {
+        let manifest = Manifest::for_tests(2, 1, 8, Aggregation::RunningMax, Some(vec![9.0; 8])).with_plan_steps(2);
+        Session::new(planning_detector(manifest, stream), usize::MAX)
+    }
+
+    fn planned(index: u32, plan: Vec<f32>) -> Step {
+        Step { planned_actions: plan, ..obs_of(index) }
+    }
+
+    #[test]
+    fn a_planning_detector_refuses_a_step_without_its_plan_like_a_malformed_one() {
+        let mut s = planning(None);
+        feed(&mut s, &planned(0, vec![0.5, 0.6]), 0.1);
+        let cases = [
+            (planned(1, vec![]), StopReason::MissingInput,
+             "detector `d` needs planned_actions with every step (the policy's planned chunk: 2 steps x 1 values); this step sent none"),
+            (planned(1, vec![0.5]), StopReason::InvalidShape, "planned_actions has 1 values, the detector expects 2"),
+            (planned(1, vec![0.5, 0.6, 0.7]), StopReason::InvalidShape, "planned_actions has 3 values, the detector expects 2"),
+            (planned(1, vec![0.5, f32::NAN]), StopReason::NonFiniteInput, "planned_actions[1][0] is NaN or infinite"),
+            // the observation and action are judged first
+            (Step { observation: vec![1.0], ..planned(1, vec![]) }, StopReason::InvalidShape, "observation has 1 values, the detector expects 2"),
+        ];
+        for (bad, reason, detail) in cases {
+            let rejection = s.check(&bad).unwrap_err();
+            assert_eq!((rejection.reason(), rejection.detail()), (reason, detail.to_owned()), "{bad:?}");
+            let d = s.reject(bad.index, &rejection);
+            assert!(d.stop() && !d.accepted && d.score.is_none());
+            assert_eq!(s.expected_index(), 1, "a refused step changes nothing");
+        }
+        let d = feed(&mut s, &planned(1, vec![0.7, 0.8]), 0.2);
+        assert!(d.accepted && d.stop());
+        assert_eq!((d.reason(), d.stop_index()), (Some(StopReason::MissingInput), Some(1)), "the first stop latched");
+    }
+
+    #[test]
+    fn a_planning_detector_gets_each_action_followed_by_its_plan() {
+        let mut s = planning(None);
+        feed(&mut s, &planned(0, vec![0.5, 0.6]), 0.1);
+        s.check(&planned(1, vec![0.7, 0.8])).unwrap();
+        let b = s.push(&planned(1, vec![0.7, 0.8])).unwrap();
+        assert_eq!((b.steps, b.obs.len()), (2, 4));
+        assert_eq!(b.act, vec![1.0, 0.5, 0.6, 11.0, 0.7, 0.8]);
+
+        let mut streamed = planning(Some(StreamSpec { window: 2, state_size: 1 }));
+        let b = streamed.push(&planned(0, vec![0.5, 0.6])).unwrap();
+        assert_eq!(b.act, vec![0.0, 0.0, 0.0, 1.0, 0.5, 0.6], "the window's padding is a whole row");
+        streamed.record_scored(0, Ok(Scored { scores: vec![0.1], states: vec![0.0] }));
+        for i in 1..6 {
+            let b = streamed.push(&planned(i, vec![i as f32, -(i as f32)])).unwrap();
+            let previous = (i - 1) as f32;
+            let earlier = if i == 1 { vec![1.0, 0.5, 0.6] } else { vec![previous * 10.0 + 1.0, previous, -previous] };
+            assert_eq!(b.act, [earlier, vec![i as f32 * 10.0 + 1.0, i as f32, -(i as f32)]].concat());
+            streamed.record_scored(i, Ok(Scored { scores: vec![0.1], states: vec![0.0] }));
+        }
+        assert!(streamed.act.len() <= 2 * 2 * 3, "at most 2W rows of the wider act stay buffered");
+    }
+
+    #[test]
+    fn a_detector_without_a_plan_ignores_one_sent_anyway() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        for plan in [vec![f32::NAN], vec![1.0; 100]] {
+            let step = Step { planned_actions: plan, ..ok(0) };
+            s.check(&step).unwrap();
+        }
+        let b = s.push(&Step { planned_actions: vec![7.0, 8.0], ..ok(0) }).unwrap();
+        assert_eq!(b.act, vec![0.1], "the plan is not stored");
     }
 
     #[test]

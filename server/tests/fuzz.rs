@@ -7,8 +7,9 @@
 //! Properties: nothing panics; a step is rejected exactly when the documented checks say so, in
 //! their documented order, and a rejection changes nothing; the expected index advances by one on
 //! each accepted step and never otherwise; every buffer handed to the module is bounded by
-//! `max_steps x dims` and matches its declared length; stop is sticky (the first reason and
-//! index never change); scores and thresholds follow the aggregation and the calibration.
+//! `max_steps x dims` and matches its declared length (a plan stored exactly when the detector
+//! declares one); stop is sticky (the first reason and index never change); scores and
+//! thresholds follow the aggregation and the calibration.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -26,7 +27,7 @@ const OBS_DIM: usize = 3;
 const ACT_DIM: usize = 2;
 
 /// A detector whose module is never called: a session only reads its manifest.
-fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
+fn detector(aggregation: Aggregation, thresholds: Vec<f32>, plan_steps: usize) -> Arc<Detector> {
     let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
     let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
         .expect("tracing a trivial module");
@@ -50,8 +51,9 @@ fn detector(aggregation: Aggregation, thresholds: Vec<f32>) -> Arc<Detector> {
                 thresholds,
                 n_conformal: Some(10),
             }),
+            plan_steps,
         },
-        module: Arc::new(ScoringModule::new(module, OBS_DIM, ACT_DIM)),
+        module: Arc::new(ScoringModule::new(module, OBS_DIM, ACT_DIM * (1 + plan_steps))),
     })
 }
 
@@ -99,6 +101,7 @@ struct Op {
     index: IndexChoice,
     observation: Vec<f32>,
     action: Vec<f32>,
+    planned_actions: Vec<f32>,
     raw: Raw,
 }
 
@@ -109,13 +112,23 @@ fn op() -> impl Strategy<Value = Op> {
         1 => prop_oneof![Just(u32::MAX), Just(u32::MAX - 1), any::<u32>()].prop_map(IndexChoice::Any),
     ];
     let raw = prop_oneof![8 => value().prop_map(Raw::Score), 1 => Just(Raw::Failed)];
-    (index, vector(OBS_DIM), vector(ACT_DIM), raw)
-        .prop_map(|(index, observation, action, raw)| Op { index, observation, action, raw })
+    let plan = prop_oneof![2 => vector(PLAN_STEPS * ACT_DIM), 1 => Just(Vec::new())];
+    (index, vector(OBS_DIM), vector(ACT_DIM), plan, raw).prop_map(|(index, observation, action, planned_actions, raw)| Op {
+        index,
+        observation,
+        action,
+        planned_actions,
+        raw,
+    })
 }
 
+/// The plan a planning fuzz detector declares.
+const PLAN_STEPS: usize = 2;
+
 /// The documented checks, in their documented order (docs/server.md): index, horizon, then
-/// field by field (observation, action) its length and its values.
-fn expected_rejection(step: &Step, expected: u32, max_steps: usize) -> Option<StopReason> {
+/// field by field (observation, action) its length and its values, then the plan where the
+/// detector declares one: present, its length, its values.
+fn expected_rejection(step: &Step, expected: u32, max_steps: usize, plan_steps: usize) -> Option<StopReason> {
     if step.index != expected {
         return Some(StopReason::StepOutOfOrder);
     }
@@ -127,6 +140,17 @@ fn expected_rejection(step: &Step, expected: u32, max_steps: usize) -> Option<St
             return Some(StopReason::InvalidShape);
         }
         if !values.iter().all(|v| v.is_finite()) {
+            return Some(StopReason::NonFiniteInput);
+        }
+    }
+    if plan_steps > 0 {
+        if step.planned_actions.is_empty() {
+            return Some(StopReason::MissingInput);
+        }
+        if step.planned_actions.len() != plan_steps * ACT_DIM {
+            return Some(StopReason::InvalidShape);
+        }
+        if !step.planned_actions.iter().all(|v| v.is_finite()) {
             return Some(StopReason::NonFiniteInput);
         }
     }
@@ -175,10 +199,11 @@ proptest! {
         cap in prop_oneof![Just(usize::MAX), 1usize..14],
         score_every in prop_oneof![3 => Just(1usize), 1 => 2usize..4],
         score_phase in 0u64..4,
+        plan_steps in prop_oneof![Just(0), Just(PLAN_STEPS)],
         ops in prop::collection::vec(op(), 0..64),
     ) {
         let horizon = thresholds.len();
-        let mut session = Session::new(detector(aggregation, thresholds.clone()), cap).with_score_every(score_every, score_phase);
+        let mut session = Session::new(detector(aggregation, thresholds.clone(), plan_steps), cap).with_score_every(score_every, score_phase);
         let max_steps = cap.min(horizon);
         prop_assert_eq!(session.max_steps(), max_steps);
 
@@ -191,8 +216,8 @@ proptest! {
                 IndexChoice::Offset(d) => (expected as i64 + d).clamp(0, u32::MAX as i64) as u32,
                 IndexChoice::Any(i) => i,
             };
-            let step = Step { index, observation: op.observation, action: op.action };
-            let decision = match (session.check(&step), expected_rejection(&step, expected, max_steps)) {
+            let step = Step { index, observation: op.observation, action: op.action, planned_actions: op.planned_actions };
+            let decision = match (session.check(&step), expected_rejection(&step, expected, max_steps, plan_steps)) {
                 (Err(rejection), Some(reason)) => {
                     prop_assert_eq!(rejection.reason(), reason, "{:?}", rejection);
                     let d = session.reject(step.index, &rejection);
@@ -206,7 +231,7 @@ proptest! {
                             prop_assert!(batch.steps >= 1 && batch.steps <= expected as usize + 1);
                             prop_assert!(batch.steps <= max_steps, "buffer beyond max_steps");
                             prop_assert_eq!(batch.obs.len(), batch.steps * OBS_DIM);
-                            prop_assert_eq!(batch.act.len(), batch.steps * ACT_DIM);
+                            prop_assert_eq!(batch.act.len(), batch.steps * ACT_DIM * (1 + plan_steps), "the plan is stored exactly when declared");
                             prop_assert_eq!(&batch.lengths, &vec![batch.steps as i64]);
                             let raw = match op.raw {
                                 Raw::Score(s) => Ok(s),
@@ -282,18 +307,25 @@ proptest! {
             prop::collection::vec(prop_oneof![Just(serde_json::json!(1.0)), Just(serde_json::json!(null)), Just(serde_json::json!("inf")), any::<f64>().prop_map(|v| serde_json::json!(v))], 0..7).prop_map(Some),
         ],
         alpha in prop_oneof![Just(0.1f64), any::<f64>()],
+        plan_steps in prop_oneof![Just(None), (0u64..70).prop_map(|v| Some(serde_json::json!(v))), any::<i64>().prop_map(|v| Some(serde_json::json!(v)))],
     ) {
         let calibration = thresholds.map(|t| serde_json::json!({
             "method": "m", "alpha": alpha, "n_episodes": 3, "source": "s", "thresholds": t,
         }));
-        let text = serde_json::json!({
+        let mut json = serde_json::json!({
             "schema_version": schema, "kind": "k", "obs_dim": obs_dim, "act_dim": act_dim,
             "max_horizon": horizon, "aggregation": aggregation, "module_file": module_file,
             "module_sha256": sha, "torch_version": "2.13.0", "calibration": calibration,
-        }).to_string();
+        });
+        if let Some(h) = &plan_steps {
+            json["plan_steps"] = h.clone();
+        }
+        let text = json.to_string();
         if let Ok(m) = Manifest::parse(&text, Path::new("fuzz.json")) {
             prop_assert_eq!(m.schema_version, 1);
             prop_assert!(m.obs_dim >= 1 && m.act_dim >= 1 && m.max_horizon >= 1);
+            prop_assert_eq!(Some(m.plan_steps as u64), plan_steps.map_or(Some(0), |h| h.as_u64()));
+            prop_assert!(m.plan_steps <= 64 && m.act_dim.checked_mul(1 + m.plan_steps).is_some());
             prop_assert!(!m.module_file.is_empty() && !m.module_file.contains(['/', '\\']) && !m.module_file.starts_with('.'));
             prop_assert!(m.module_sha256.len() == 64 && m.module_sha256.bytes().all(|b| b.is_ascii_hexdigit()));
             if let Some(c) = &m.calibration {

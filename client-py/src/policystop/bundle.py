@@ -23,6 +23,9 @@ MODULE_FILE = "module.pt"
 MANIFEST_FILE = "manifest.json"
 AGGREGATIONS = ("instantaneous", "running_max")
 CALIBRATION_SOURCES = ("demonstrations", "rollouts")
+# Most planned actions per step a manifest may declare (the server's limit too): every buffered
+# step of every session holds its plan.
+MAX_PLAN_STEPS = 64
 
 
 class BundleError(ValueError):
@@ -67,6 +70,10 @@ class Manifest:
     training: dict[str, Any] = field(default_factory=dict)
     module_file: str = MODULE_FILE
     schema_version: int = SCHEMA_VERSION
+    # H > 0: the module reads, with every step, the policy's planned chunk of H actions from that
+    # step on; its `act` rows are then act_dim * (1 + H) wide (the action, then the plan).
+    # Bundles made before this field existed read none.
+    plan_steps: int = 0
 
     def validate(self) -> None:
         if self.aggregation not in AGGREGATIONS:
@@ -74,6 +81,8 @@ class Manifest:
         for name in ("obs_dim", "act_dim", "max_horizon"):
             if getattr(self, name) < 1:
                 raise BundleError(f"{name} must be >= 1")
+        if not isinstance(self.plan_steps, int) or not 0 <= self.plan_steps <= MAX_PLAN_STEPS:
+            raise BundleError(f"plan_steps {self.plan_steps!r} outside 0..={MAX_PLAN_STEPS}")
         if self.calibration is not None:
             self.calibration.validate(self.max_horizon)
 

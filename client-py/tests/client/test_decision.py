@@ -131,13 +131,36 @@ def test_episode_arrays_from_pairs_and_objects():
         action: np.ndarray
 
     obs, act = np.ones((4, 3)), np.zeros((4, 2))
-    for episode in ((obs, act), Recorded(obs, act)):
-        o, a = episode_arrays(episode)
+    for episode in ((obs, act), Recorded(obs, act), (obs, act, None)):
+        o, a, plan = episode_arrays(episode)
         assert o.dtype == a.dtype == np.float32 and o.shape == (4, 3) and a.shape == (4, 2)
+        assert plan is None
     with pytest.raises(ValueError):
         episode_arrays((np.ones(3), np.ones((3, 1))))
     proto = episode_to_proto("e", obs.astype(np.float32), act.astype(np.float32))
     assert proto.length == 4 and len(proto.observations) == 12 and len(proto.actions) == 8
+    assert len(proto.planned_actions) == 0
+
+
+def test_episode_arrays_carry_a_plan_of_t_by_h_by_act_dim():
+    @dataclasses.dataclass
+    class Planned:
+        state: np.ndarray
+        action: np.ndarray
+        planned_actions: np.ndarray
+
+    obs, act = np.ones((4, 3)), np.zeros((4, 2))
+    plan = np.arange(4 * 5 * 2, dtype=np.float64).reshape(4, 5, 2)
+    for episode in ((obs, act, plan), Planned(obs, act, plan)):
+        _, _, p = episode_arrays(episode)
+        assert p.dtype == np.float32 and p.shape == (4, 5, 2)
+    for bad in (plan.reshape(4, 10), plan[:3]):
+        with pytest.raises(ValueError, match="planned_actions"):
+            episode_arrays((obs, act, bad))
+    with pytest.raises(ValueError):
+        episode_arrays((obs, act, plan, plan))
+    proto = episode_to_proto("e", *episode_arrays((obs, act, plan)))
+    assert list(proto.planned_actions) == plan.reshape(-1).tolist(), "row-major [T, H, act_dim]"
 
 
 def test_detector_info_from_proto():
@@ -146,6 +169,9 @@ def test_detector_info_from_proto():
                            torch_version="2.13.0", schema_version=1)
     assert DetectorInfo.from_proto(info).calibration is None
     assert DetectorInfo.from_proto(info).aggregation == "running_max"
+    assert DetectorInfo.from_proto(info).plan_steps == 0, "a detector that needs no plan"
+    info.plan_steps = 8
+    assert DetectorInfo.from_proto(info).plan_steps == 8
     info.aggregation = pb.AGGREGATION_INSTANTANEOUS
     info.calibration.CopyFrom(pb.Calibration(method="m", alpha=0.05, n_episodes=9,
                                              source="rollouts", thresholds=[1.0, 2.0]))

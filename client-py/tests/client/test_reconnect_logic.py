@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from policystop.client import StopReason
 from policystop.client.ledger import StepLedger, replay_matches
 from policystop.client.values import decision_from_proto
@@ -38,6 +40,18 @@ def test_ledger_records_scores_of_accepted_steps_for_the_replay():
     assert ledger.accepted_scores == [0.5, None]
     assert ledger.server_latch == ledger.latch
     assert ledger.latch.reason == StopReason.INVALID_SHAPE
+
+
+def test_the_replay_resends_each_accepted_steps_plan():
+    ledger = StepLedger()
+    planned = pb.Step(index=0, observation=[0.0], action=[0.5], planned_actions=[0.5, 0.6, 0.7])
+    ledger.sent(planned)
+    ledger.answered(answer(0))
+    ledger.sent(pb.Step(index=1, observation=[0.0], action=[0.5], planned_actions=[9.0]))
+    ledger.answered(answer(1, accepted=False, stop=True, stop_index=1, score=None,
+                           reason=pb.STOP_REASON_INVALID_SHAPE))
+    assert ledger.accepted_steps == [planned]
+    assert list(ledger.accepted_steps[0].planned_actions) == pytest.approx([0.5, 0.6, 0.7])
 
 
 def test_a_rejection_latched_on_the_old_stream_holds_on_the_resumed_one():

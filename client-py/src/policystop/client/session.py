@@ -172,18 +172,23 @@ class Session:
     # -- stepping -------------------------------------------------------------------------------
 
     def step(self, observation: Any, action: Any, index: int | None = None, *,
-             deadline_s: float | None = None) -> Decision:
+             deadline_s: float | None = None, planned_actions: Any = None) -> Decision:
         """Sends one step and returns its decision within the deadline; never raises.
 
         `index` defaults to the index the server expects (it advances only on accepted steps).
+        `planned_actions` is the policy's planned chunk at this step, [plan_steps, act_dim] (its
+        first row the action about to be executed), sent flattened: a detector whose
+        `detector.plan_steps` > 0 refuses a step without it (MISSING_INPUT), any other ignores it.
+        The replay after a reconnect resends each accepted step's plan.
         """
         started = time.monotonic()
         deadline = started + (self.step_deadline_s if deadline_s is None else deadline_s)
         with self._lock:
-            return self._step_locked(observation, action, index, started, deadline)
+            return self._step_locked(observation, action, planned_actions, index, started,
+                                     deadline)
 
-    def _step_locked(self, observation: Any, action: Any, index: int | None, started: float,
-                     deadline: float) -> Decision:
+    def _step_locked(self, observation: Any, action: Any, planned_actions: Any,
+                     index: int | None, started: float, deadline: float) -> Decision:
         def fail(cause: FailClosedCause, detail: str, at: int,
                  code: grpc.StatusCode | None = None) -> Decision:
             self._ledger.latch_fail_closed(at)
@@ -203,6 +208,8 @@ class Session:
         try:
             request = pb.Step(index=at, observation=as_float_vector(observation),
                               action=as_float_vector(action))
+            if planned_actions is not None:
+                request.planned_actions.extend(as_float_vector(planned_actions))
         except (TypeError, ValueError) as error:
             return fail(FailClosedCause.INVALID_CLIENT_INPUT, f"cannot send step: {error}", at)
 

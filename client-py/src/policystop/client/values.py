@@ -28,6 +28,8 @@ class StopReason(enum.StrEnum):
     STEP_OUT_OF_ORDER = "STEP_OUT_OF_ORDER"
     HORIZON_EXCEEDED = "HORIZON_EXCEEDED"
     DETECTOR_FAILURE = "DETECTOR_FAILURE"
+    # The detector needs an input the step did not send (planned_actions).
+    MISSING_INPUT = "MISSING_INPUT"
     # Client side only: the session stopped because the server could not answer in time or at all.
     FAIL_CLOSED = "FAIL_CLOSED"
 
@@ -52,7 +54,7 @@ class FailClosedCause(enum.StrEnum):
     PROTOCOL_ERROR = "PROTOCOL_ERROR"
     # step() after close().
     SESSION_CLOSED = "SESSION_CLOSED"
-    # The observation/action could not be turned into float vectors; nothing was sent.
+    # The observation/action/plan could not be turned into float vectors; nothing was sent.
     INVALID_CLIENT_INPUT = "INVALID_CLIENT_INPUT"
     # A reconnect's replay did not reproduce the recorded decisions (another detector bundle, other
     # scores): the session stays broken for good.
@@ -112,6 +114,9 @@ class DetectorInfo:
     module_sha256: str
     torch_version: str
     schema_version: int
+    # Rows of the policy's planned chunk the detector needs with every step (`Session.step`'s
+    # `planned_actions`, [plan_steps, act_dim]); 0: it needs none.
+    plan_steps: int = 0
 
     @classmethod
     def from_proto(cls, info: pb.DetectorInfo) -> "DetectorInfo":
@@ -125,7 +130,7 @@ class DetectorInfo:
         return cls(name=info.name, kind=info.kind, obs_dim=info.obs_dim, act_dim=info.act_dim,
                    max_horizon=info.max_horizon, aggregation=aggregation, calibration=calibration,
                    module_sha256=info.module_sha256, torch_version=info.torch_version,
-                   schema_version=info.schema_version)
+                   schema_version=info.schema_version, plan_steps=info.plan_steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,23 +152,38 @@ def as_float_vector(values: Any) -> list[float]:
     return array.reshape(-1).tolist()
 
 
-def episode_arrays(episode: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(obs [T,Do], act [T,Da]) float32 from a pair or from an object with `.state`/`.action`."""
+def episode_arrays(episode: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(obs [T,Do], act [T,Da], plan [T,H,Da] or None) float32 from a pair (obs, act), a triple
+    (obs, act, plan) or an object with `.state`/`.action` and optionally `.planned_actions`; a plan
+    of None is none."""
     if hasattr(episode, "state") and hasattr(episode, "action"):
-        obs, act = episode.state, episode.action
+        obs, act, plan = episode.state, episode.action, getattr(episode, "planned_actions", None)
     else:
-        obs, act = episode
+        obs, act, *rest = episode
+        if len(rest) > 1:
+            raise ValueError(f"an episode is (obs, act) or (obs, act, plan), not "
+                             f"{2 + len(rest)} items")
+        plan = rest[0] if rest else None
     obs = np.asarray(obs, dtype=np.float32)
     act = np.asarray(act, dtype=np.float32)
     if obs.ndim != 2 or act.ndim != 2:
         raise ValueError(f"episode arrays must be [T, D]; got obs {obs.shape}, act {act.shape}")
-    return obs, act
+    if plan is not None:
+        plan = np.asarray(plan, dtype=np.float32)
+        if plan.ndim != 3 or plan.shape[0] != obs.shape[0]:
+            raise ValueError(f"planned_actions must be [T, H, act_dim] with T = {obs.shape[0]}; "
+                             f"got {plan.shape}")
+    return obs, act, plan
 
 
-def episode_to_proto(episode_id: str, obs: np.ndarray, act: np.ndarray) -> pb.Episode:
+def episode_to_proto(episode_id: str, obs: np.ndarray, act: np.ndarray,
+                     plan: np.ndarray | None = None) -> pb.Episode:
     # The server checks that T matches the array sizes, so `length` comes from the observations.
-    return pb.Episode(episode_id=episode_id, length=obs.shape[0],
-                      observations=obs.reshape(-1).tolist(), actions=act.reshape(-1).tolist())
+    episode = pb.Episode(episode_id=episode_id, length=obs.shape[0],
+                         observations=obs.reshape(-1).tolist(), actions=act.reshape(-1).tolist())
+    if plan is not None:
+        episode.planned_actions.extend(plan.reshape(-1).tolist())
+    return episode
 
 
 @dataclasses.dataclass(frozen=True)
