@@ -80,6 +80,16 @@ def open_sessions(server: LocalServer) -> int | None:
     return int(float(match.group(1))) if match else 0
 
 
+def planned(obs: np.ndarray, act: np.ndarray, plan_steps: int) -> np.ndarray | None:
+    """Every step's plan [T, plan_steps, act_dim] for a detector that reads one (it refuses a step
+    without it), else None: the episode's next actions, as a demonstration's plan."""
+    if not plan_steps:
+        return None
+    from policystop.detectors.common import Trajectory, planned_chunks  # imports torch
+
+    return planned_chunks(Trajectory(obs, act), plan_steps)
+
+
 def session_worker(worker: int, target: str, detectors: list[str], episodes: list, hz: float,
                    deadline_s: float, end: float, counters: Counters) -> None:
     import grpc
@@ -99,11 +109,13 @@ def session_worker(worker: int, target: str, detectors: list[str], episodes: lis
                 time.sleep(period)
                 n += 1
                 continue
+            plan = planned(obs, act, session.detector.plan_steps)
             tick = time.monotonic()
             for t in range(len(obs)):
                 if time.monotonic() >= end:
                     break
-                decision = session.step(obs[t], act[t])
+                decision = session.step(obs[t], act[t],
+                                        planned_actions=None if plan is None else plan[t])
                 with counters.lock:
                     counters.steps += 1
                     counters.latencies.append(decision.client_latency_s)

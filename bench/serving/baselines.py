@@ -21,10 +21,15 @@ from pathlib import Path
 import numpy as np
 
 
-def random_episode(rng: np.random.Generator, steps: int, obs_dim: int,
-                   act_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    return (rng.uniform(-1, 1, (steps, obs_dim)).astype(np.float32),
-            rng.uniform(-1, 1, (steps, act_dim)).astype(np.float32))
+def random_episode(rng: np.random.Generator, steps: int, manifest) -> tuple[np.ndarray, np.ndarray]:
+    """Observations and the module contract's act rows (`module_actions`): for a bundle that
+    declares `plan_steps` > 0 each action is followed by its plan, here the next actions, as a
+    demonstration's (`planned_chunks`), so that the module reads rows of the width it serves."""
+    from policystop.detectors.common import Trajectory, module_actions
+
+    obs = rng.uniform(-1, 1, (steps, manifest.obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (steps, manifest.act_dim)).astype(np.float32)
+    return obs, module_actions(Trajectory(obs, act), manifest.plan_steps)
 
 
 def quantiles_us(samples_s: list[float]) -> dict[str, float]:
@@ -69,7 +74,7 @@ def inprocess(bundle: Path, episodes: int, steps: int, threads: int, max_seconds
                                  torch.tensor([t + 1], dtype=torch.int64))
 
     def run_episode(record: bool) -> None:
-        obs, act = random_episode(rng, steps, manifest.obs_dim, manifest.act_dim)
+        obs, act = random_episode(rng, steps, manifest)
         aggregate, state = None, torch.zeros(1, state_size)
         for t in range(steps):
             started = time.perf_counter()
@@ -89,7 +94,7 @@ def inprocess(bundle: Path, episodes: int, steps: int, threads: int, max_seconds
         run_episode(record=True)
         done += 1
     return {"mode": "inprocess_stream" if stream else "inprocess", "bundle": bundle.name,
-            "threads": threads, "episodes": done,
+            "plan_steps": manifest.plan_steps, "threads": threads, "episodes": done,
             "steps": len(samples), "latency_us": quantiles_us(samples),
             "steps_per_s": len(samples) / sum(samples)}
 
@@ -109,7 +114,7 @@ def prefix_loop(bundle: Path, episodes: int, steps: int, threads: int, max_secon
 
     module, manifest = load(bundle, threads)
     rng = np.random.default_rng(seed)
-    test = [random_episode(rng, steps, manifest.obs_dim, manifest.act_dim) for _ in range(episodes)]
+    test = [random_episode(rng, steps, manifest) for _ in range(episodes)]
     with torch.no_grad():
         module.score_last(torch.from_numpy(test[0][0][None]), torch.from_numpy(test[0][1][None]),
                           torch.tensor([steps]))

@@ -22,7 +22,8 @@ import numpy as np
 
 def serve_grpcio(models: Path, listen: str, threads: int, max_workers: int) -> None:
     """StopCheck and GetDetector for every bundle of `models`, the straightforward way: one
-    thread per stream, the growing prefix scored with `score_last` at every step."""
+    thread per stream, the growing prefix scored with `score_last` at every step (with each
+    step's `planned_actions` in its act row for a bundle that declares `plan_steps`)."""
     import grpc
     import torch
 
@@ -46,7 +47,7 @@ def serve_grpcio(models: Path, listen: str, threads: int, max_workers: int) -> N
                                        source=cal.source, thresholds=cal.thresholds,
                                        n_conformal=cal.n_conformal or 0) if cal else None,
             module_sha256=m.module_sha256, torch_version=m.torch_version,
-            schema_version=m.schema_version)
+            schema_version=m.schema_version, plan_steps=m.plan_steps)
 
     class Servicer(pb_grpc.PolicyStopServicer):
         def GetDetector(self, request, context):
@@ -65,13 +66,16 @@ def serve_grpcio(models: Path, listen: str, threads: int, max_workers: int) -> N
                 episode_id=first.open.episode_id, detector=info(name),
                 max_episode_steps=m.max_horizon, idle_timeout_ms=10000))
             obs = np.zeros((m.max_horizon, m.obs_dim), np.float32)
-            act = np.zeros((m.max_horizon, m.act_dim), np.float32)
+            # the module's act rows: the action, then the step's plan where the bundle reads one
+            act = np.zeros((m.max_horizon, m.act_dim * (1 + m.plan_steps)), np.float32)
             n, aggregate, stopped = 0, None, None
             for request in request_iterator:
                 started = time.perf_counter()
                 step = request.step
                 obs[n] = step.observation
-                act[n] = step.action
+                act[n, :m.act_dim] = step.action
+                if m.plan_steps:  # unchecked like the rest: a step without a plan fails the stream
+                    act[n, m.act_dim:] = step.planned_actions
                 n += 1
                 with torch.no_grad():
                     raw = float(module.score_last(torch.from_numpy(obs[None, :n]),

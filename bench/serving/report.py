@@ -38,6 +38,12 @@ def write_benchmarks_md(path: Path, results: list[dict], meta: dict, args) -> No
              "so absolute numbers are noisy). Rust server: default flags (2 inference workers, "
              "1 intra-op thread). Python baselines: torch with 1 thread. Episodes of "
              f"{args.steps} steps; latencies are client-observed (send → decision) in µs.", ""]
+    planning = sorted({f"{r['bundle']} ({r['plan_steps']})" for r in results
+                       if r.get("mode") == "inprocess" and r.get("plan_steps")})
+    if planning:  # their steps carry more than the others', so the reader should know which
+        lines += [f"Detectors that read the policy's plan (plan steps): {', '.join(planning)}; "
+                  "each step carries a plan of that many actions (in process the next "
+                  "actions, from the load generator zeros), as the module reads it.", ""]
     # target 1: single session
     lines += ["### One session, as fast as possible (target: served p50 ≤ 1.2 × in-process)", "",
               "| detector | in-process Python score_last p50 | Rust served p50 / p99 | ratio p50 | "
