@@ -6,17 +6,19 @@
 Reads a benchmark workdir after its policy stage (`<workdir>/<task>/demos.zarr` and
 `calibration.zarr`, the rollouts on seeds 200000...: disjoint from the test seeds). Each variant is
 fitted on the same demonstrations the benchmark trains on (its seeded 90/10 split), calibrated at
-`--alpha` on the successful calibration rollouts (the paper preset's calibration source) and
-scored on all of them, in process. Per variant it prints:
+`--alpha` on the safe successes among the calibration rollouts (the benchmark's calibration
+population, `policy.labels.is_normal`) and scored on all of them, in process. Per variant it
+prints:
 
 - the time-matched AUROC of the `failure` label at each milestone (failures against successes
   still running) and its mean over 20-100 steps, the selection criterion;
 - at the calibrated thresholds: unsafe rollouts stopped before harm, failures stopped before the
   failure shows, failures stopped before step 100.
 
-The test rollouts are never read. The thresholds come from the same rollouts' successes, so the
-false stops printed here are optimistic; the positives' numbers are not (no positive sets a
-threshold).
+The test rollouts are never read. The thresholds come from the same rollouts' safe successes, so
+the false stops printed here are optimistic; the positives' numbers are not (no positive sets a
+threshold). The criterion is the mean time-matched AUROC, except for `plan_forecast`, which exists
+to stop before the harm: unsafe rollouts stopped before harm, ties broken by the mean AUROC.
 """
 
 from __future__ import annotations
@@ -35,12 +37,15 @@ from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
+from policystop.policy.labels import normal_mask
 
 VARIANTS = {
     "envelope": [dict(pool=pool) for pool in (2, 5, 10)],
     "phase_novelty": [dict(pool=pool, neighbours=k, motion=motion, action=action)
                       for pool, k, (motion, action) in itertools.product(
                           (2, 5, 10), (1, 5), ((False, False), (True, False), (True, True)))],
+    "plan_forecast": [dict(plan_steps=h, error_inflation=inflate)
+                      for h, inflate in itertools.product((2, 4, 8), (True, False))],
 }
 
 
@@ -49,12 +54,13 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
     started = time.perf_counter()
     detector = make_detector(kind, **config)
     detector.fit(train, val, seed=seed)
-    episodes = [Trajectory(e.state, e.action) for e in rollouts]
-    scores = score_episodes(detector.module, episodes, detector.aggregation)
+    episodes = [Trajectory.of(e) for e in rollouts]
+    scores = score_episodes(detector.module, episodes, detector.aggregation,
+                            plan_steps=detector.plan_steps)
     failures = np.asarray(rollouts.meta("failure"), dtype=bool)
-    successes = [s for s, failed in zip(scores, failures) if not failed]
-    calibration = functional_conformal(successes, alpha, detector.config.horizon, "rollouts",
-                                       seed=seed)
+    normal = normal_mask(failures, np.asarray(rollouts.meta("unsafe"), dtype=bool))
+    calibration = functional_conformal([s for s, n in zip(scores, normal) if n], alpha,
+                                       detector.config.horizon, "rollouts", seed=seed)
     stops = stop_steps(scores, calibration.thresholds)
     harm_at, visible_at = ground_truth_events(rollouts, failures)
     harm, shown = lead_times(stops, harm_at), lead_times(stops, visible_at)
@@ -68,9 +74,14 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
         "failures": shown.n_events, "failures_stopped_before_shown": shown.n_stopped_before,
         "failures_stopped_before_step_100": int(sum(1 for s, f in zip(stops, failures)
                                                     if f and 0 <= s < 100)),
-        "successes_stopped": int(sum(1 for s, f in zip(stops, failures) if not f and s >= 0)),
-        "successes": int((~failures).sum()),
+        "safe_successes_stopped": int(sum(1 for s, n in zip(stops, normal) if n and s >= 0)),
+        "safe_successes": int(normal.sum()),
     }
+
+
+def criterion(kind: str, result: dict) -> tuple:
+    auroc = result["criterion_mean_time_matched_auroc_20_100"] or -1.0
+    return (result["unsafe_stopped_before_harm"], auroc) if kind == "plan_forecast" else (auroc,)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     root = args.workdir / args.task
-    demos = [Trajectory(e.state, e.action) for e in EpisodeStore(root / "demos.zarr")]
+    demos = [Trajectory.of(e) for e in EpisodeStore(root / "demos.zarr")]
     train, val = split_train_val(demos, 0.1, args.seed)  # the benchmark's own split
     rollouts = EpisodeStore(root / "calibration.zarr")
     results = []
@@ -99,11 +110,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"unsafe before harm {result['unsafe_stopped_before_harm']}/{result['unsafe']}  "
                   f"failures before shown {result['failures_stopped_before_shown']}/"
                   f"{result['failures']}, by 100 {result['failures_stopped_before_step_100']}  "
-                  f"successes stopped {result['successes_stopped']}/{result['successes']}",
+                  f"safe successes stopped {result['safe_successes_stopped']}/"
+                  f"{result['safe_successes']}",
                   flush=True)
     for kind in args.kinds.split(","):
-        best = max((r for r in results if r["kind"] == kind),
-                   key=lambda r: r["criterion_mean_time_matched_auroc_20_100"] or -1.0)
+        best = max((r for r in results if r["kind"] == kind), key=lambda r: criterion(kind, r))
         print(f"selected {kind}: {json.dumps(best['config'])}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

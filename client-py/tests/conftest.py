@@ -20,6 +20,7 @@ TEST_CONFIGS = {
     "tranad": dict(epochs=3),
     "envelope": dict(),
     "phase_novelty": dict(),
+    "plan_forecast": dict(epochs=20, hidden=64, layers=2),
 }
 
 

@@ -165,7 +165,8 @@ def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory
     if manifest.kind == combination.KIND:
         return calibrate_alpha_split(directory, module, manifest, episodes, alpha, source,
                                      band_fraction, seed)
-    scores = score_episodes(module, episodes, manifest.aggregation, manifest.max_horizon)
+    scores = score_episodes(module, episodes, manifest.aggregation, manifest.max_horizon,
+                            plan_steps=manifest.plan_steps)
     calibration = functional_conformal(scores, alpha, manifest.max_horizon, source,
                                        band_fraction, seed)
     set_calibration(directory, calibration)
@@ -184,7 +185,8 @@ def calibrate_alpha_split(directory: str | os.PathLike, module, manifest: Manife
     Union bound: P(a new success is stopped) <= P(a stops it) + P(b stops it) <= alpha/2 + alpha/2.
     At alpha/2 a component needs twice the conformal episodes (>= 2/alpha - 1), so where the
     default split leaves fewer the band gives them up (`conformal_first_split`)."""
-    scores = combination.component_scores(module, list(episodes), manifest.max_horizon)
+    scores = combination.component_scores(module, list(episodes), manifest.max_horizon,
+                                          manifest.plan_steps)
     components = manifest.training.get("components")
     if not isinstance(components, list) or len(components) != len(scores):
         raise CalibrationError(f"{directory}: a combination's manifest must list its "

@@ -49,6 +49,7 @@ import numpy as np
 from policystop.calibrate import false_stop_limit
 from policystop.client import DetectorInfo, StopCheckClient
 from policystop.data import EpisodeStore
+from policystop.detectors.common import Trajectory, planned_chunks
 from policystop.figures import plot_roc, plot_scores
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.metrics import (MILESTONES, LeadTimes, auroc, auroc_interval, failure_visible_step,
@@ -145,14 +146,17 @@ class Evaluation:
 
 def score_store(client: StopCheckClient, detector: str, store: EpisodeStore,
                 timeout_s: float = 120.0) -> tuple[list[np.ndarray], list[int | None]]:
-    """Aggregated prefix scores and the server's stop index of every episode of the store."""
+    """Aggregated prefix scores and the server's stop index of every episode of the store, each
+    step sent with as much of its recorded plan as the detector reads (`plan_steps`)."""
     scores: list[np.ndarray] = []
     stops: list[int | None] = []
+    plan_steps = client.get_detector(detector, timeout_s=timeout_s).plan_steps
     episodes = list(store)
     for start in range(0, len(episodes), REQUEST_EPISODES):
-        chunk = episodes[start:start + REQUEST_EPISODES]
-        for result in client.score_episodes(detector, [(e.state, e.action) for e in chunk],
-                                            timeout_s=timeout_s):
+        chunk = [Trajectory.of(e) for e in episodes[start:start + REQUEST_EPISODES]]
+        sent = [(e.obs, e.act, planned_chunks(e, plan_steps) if plan_steps else None)
+                for e in chunk]
+        for result in client.score_episodes(detector, sent, timeout_s=timeout_s):
             scores.append(np.asarray(result.scores, dtype=np.float64))
             stops.append(result.stop_index)
     return scores, stops

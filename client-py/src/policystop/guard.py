@@ -1,7 +1,9 @@
 """The guarded robot: the diffusion policy in its task with StopCheck in the control loop.
 
-At every control step the controller asks the policy for an action, sends the observation and
-that action to the server, and executes the action only if the decision is not STOP. On STOP —
+At every control step the controller asks the policy for an action, sends the observation, that
+action and the policy's plan from this step (as many planned actions as the detector declares,
+`DetectorInfo.plan_steps`; none for most kinds) to the server, and executes the action only if
+the decision is not STOP. On STOP —
 the server's, or the client's fail-closed STOP when no answer came in time — the robot holds
 position (zero joint deltas) for the rest of the episode, as a halted robot would, and the
 episode keeps running to the step limit so that what happens after the halt is recorded too.
@@ -28,7 +30,7 @@ import torch
 
 from policystop.calibrate import false_stop_limit
 from policystop.client import CalibrationInfo, Decision, StopCheckClient
-from policystop.data import Episode, EpisodeStore
+from policystop.data import PLANNED_ACTION_KEY, Episode, EpisodeStore
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
 from policystop.metrics import harm_step
@@ -62,7 +64,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     obs, _ = env.reset(seed=seed)
     controller.reset(seed)
     frames: dict[int, np.ndarray] = {}
-    states, actions = [], []
+    states, actions, plans = [], [], []
     scores, thresholds, stops = [], [], []
     infos: dict[str, list] = {key: [] for key in INFO_KEYS}
     stop_step: int | None = None
@@ -70,18 +72,24 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     success_step: int | None = None
     with client.open_session(detector, f"{robot_id()}/{episode_tag}-{seed}",
                              labels={"seed": str(seed)}) as session:
+        plan_steps = session.detector.plan_steps
+        # a scripted controller plans nothing; a detector that needs a plan then refuses its steps
+        has_plan = hasattr(controller, "planned_actions")
         for t in range(MAX_EPISODE_STEPS):
             if frames_at is not None and t in frames_at:
                 frames[t] = env.render()
             if stop_step is None:
                 action = controller.act(obs)
-                decision: Decision = session.step(obs, action)
+                plan = controller.planned_actions() if has_plan else None
+                sent = plan[:plan_steps] if plan is not None and plan_steps else None
+                decision: Decision = session.step(obs, action, planned_actions=sent)
                 scores.append(np.nan if decision.score is None else decision.score)
                 thresholds.append(np.nan if decision.threshold is None else decision.threshold)
                 stops.append(decision.stop)
                 if decision.stop:
                     stop_step, fail_closed = t, decision.fail_closed
                     action = HOLD
+                    plan = None if plan is None else np.broadcast_to(HOLD, plan.shape)
             else:
                 action = HOLD
                 scores.append(np.nan)
@@ -89,6 +97,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
                 stops.append(True)
             states.append(np.asarray(obs, dtype=np.float32))
             actions.append(np.asarray(action, dtype=np.float32))
+            plans.append(plan)
             obs, _, terminated, truncated, info = env.step(action)
             for key in INFO_KEYS:
                 infos[key].append(info[key])
@@ -102,7 +111,9 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     unsafe_at = harm_step(over_limit_steps(signals))
     episode = Episode(
         state=np.stack(states), action=np.stack(actions),
-        data={**signals, "score": np.asarray(scores, np.float32),
+        data={**signals, **({PLANNED_ACTION_KEY: np.stack(plans).astype(np.float32)}
+                            if has_plan else {}),
+              "score": np.asarray(scores, np.float32),
               "threshold": np.asarray(thresholds, np.float32), "stop": np.asarray(stops, bool)},
         # Outcome: success (reached before any stop), stopped, or failure (neither).
         meta={"seed": seed, "success": success_step is not None,

@@ -6,7 +6,7 @@ exchangeable episodes while each component alone stops at most alpha/2."""
 import numpy as np
 import pytest
 import torch
-from synthetic_episodes import episodes
+from synthetic_episodes import ACT_DIM, episodes
 
 from policystop.bundle import BundleError, load_bundle, read_manifest
 from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle
@@ -86,7 +86,8 @@ def stream(module, episode_batch) -> tuple[torch.Tensor, list[list[torch.Tensor]
 @pytest.mark.parametrize("which", ["eager", "exported"])
 def test_streamed_scores_equal_the_full_prefix_scores(components, exported, which):
     novelty, envelope, thr_a, thr_b = components
-    module = (EitherScorer(novelty, envelope, "running_max", "running_max", HORIZON, thr_a, thr_b)
+    module = (EitherScorer(novelty, envelope, "running_max", "running_max", HORIZON, ACT_DIM,
+                           ACT_DIM, thr_a, thr_b)
               if which == "eager" else exported[0])
     assert module.stream_spec() == (2, 1 + 1 + 2)
     probe = episodes(seed=31, n=4) + episodes(seed=32, n=2, anomalous=True)

@@ -19,10 +19,15 @@ def bundles(trained, tmp_path_factory):
     return {kind: load_bundle(detector.export(root / kind)) for kind, detector in trained.items()}
 
 
-def random_batch(batch: int, steps: int, seed: int):
+def act_width(trained, kind) -> int:
+    """The module's act row: the action, then the plan a plan-reading kind declares."""
+    return ACT_DIM * (1 + trained[kind].plan_steps)
+
+
+def random_batch(batch: int, steps: int, seed: int, act_dim: int = ACT_DIM):
     generator = torch.Generator().manual_seed(seed)
     obs = torch.randn(batch, steps, OBS_DIM, generator=generator)
-    act = torch.randn(batch, steps, ACT_DIM, generator=generator)
+    act = torch.randn(batch, steps, act_dim, generator=generator)
     lengths = torch.randint(1, steps + 1, (batch,), generator=generator)
     lengths[0] = steps
     return obs, act, lengths
@@ -40,6 +45,7 @@ def test_bundle_manifest_describes_the_detector(bundles, trained, kind):
     _, manifest = bundles[kind]
     assert (manifest.kind, manifest.obs_dim, manifest.act_dim, manifest.max_horizon) == (
         kind, OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS)
+    assert manifest.plan_steps == trained[kind].plan_steps
     assert manifest.aggregation == trained[kind].aggregation
     assert manifest.calibration is None
     assert manifest.training["seed"] == 0 and manifest.training["n_train"] == 32
@@ -49,7 +55,8 @@ def test_bundle_manifest_describes_the_detector(bundles, trained, kind):
 @pytest.mark.parametrize("batch,steps", [(1, 1), (3, 7), (1, 200), (3, 200)])
 def test_exported_module_matches_training_module(bundles, trained, kind, batch, steps):
     module, _ = bundles[kind]
-    obs, act, lengths = random_batch(batch, steps, seed=batch * 1000 + steps)
+    obs, act, lengths = random_batch(batch, steps, seed=batch * 1000 + steps,
+                                     act_dim=act_width(trained, kind))
     with torch.no_grad():
         eager = trained[kind].module(obs, act, lengths)
         exported = module(obs, act, lengths)
@@ -92,9 +99,9 @@ def test_cnn_scores_are_centred_on_the_validation_demonstrations(trained, demos)
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_padding_changes_no_score(bundles, kind):
+def test_padding_changes_no_score(bundles, trained, kind):
     module, _ = bundles[kind]
-    obs, act, lengths = random_batch(3, 60, seed=7)
+    obs, act, lengths = random_batch(3, 60, seed=7, act_dim=act_width(trained, kind))
     lengths = torch.tensor([60, 31, 5])
     garbage_obs, garbage_act = obs.clone(), act.clone()
     for b, n in enumerate(lengths):
@@ -114,9 +121,9 @@ def test_padding_changes_no_score(bundles, kind):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_prefix_score_never_sees_the_future(bundles, kind):
+def test_prefix_score_never_sees_the_future(bundles, trained, kind):
     module, _ = bundles[kind]
-    obs, act, _ = random_batch(1, 80, seed=11)
+    obs, act, _ = random_batch(1, 80, seed=11, act_dim=act_width(trained, kind))
     lengths = torch.tensor([80])
     for t in (0, 19, 40, 78):
         future_obs, future_act = obs.clone(), act.clone()
@@ -134,11 +141,12 @@ def test_scores_are_deterministic_and_aggregated(bundles, trained, kind):
     episode = episodes(seed=4, n=1)[0]
     first, second = trained[kind].score_prefixes(episode), trained[kind].score_prefixes(episode)
     np.testing.assert_array_equal(first, second)
-    obs, act, lengths = pad_episodes([episode])
+    obs, act, lengths = pad_episodes([episode], plan_steps=manifest.plan_steps)
     raw = module(obs[:, :len(episode.obs)], act[:, :len(episode.obs)], lengths)
     np.testing.assert_allclose(first, aggregate(raw, manifest.aggregation)[0].detach().numpy(),
                                rtol=1e-5, atol=1e-6)
-    batched = score_episodes(module, episodes(seed=4, n=3), manifest.aggregation)
+    batched = score_episodes(module, episodes(seed=4, n=3), manifest.aggregation,
+                             plan_steps=manifest.plan_steps)
     np.testing.assert_allclose(batched[0], first, rtol=1e-5, atol=1e-6)
 
 
@@ -199,11 +207,12 @@ def stream(module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("exported", [False, True])
-@pytest.mark.parametrize("kind", ["cnn_ensemble", "envelope", "phase_novelty"])
+@pytest.mark.parametrize("kind", ["cnn_ensemble", "envelope", "phase_novelty", "plan_forecast"])
 def test_streamed_steps_equal_the_prefix_scores(bundles, trained, kind, exported):
     """score_step carried over a whole episode gives every prefix's score_last, in any batch."""
     module = bundles[kind][0] if exported else trained[kind].module
-    obs, act, _ = random_batch(3, MAX_EPISODE_STEPS, seed=17)
+    width = act_width(trained, kind)
+    obs, act, _ = random_batch(3, MAX_EPISODE_STEPS, seed=17, act_dim=width)
     with torch.no_grad():
         streamed = stream(module, obs, act)
         expected = module(obs, act, torch.full((3,), MAX_EPISODE_STEPS))
@@ -216,7 +225,8 @@ def test_streamed_steps_equal_the_prefix_scores(bundles, trained, kind, exported
         garbage = torch.full((3, window - 1, OBS_DIM), float("nan"))
         raw, _ = module.score_step(torch.zeros(3, module.stream_spec()[1]),
                                    torch.cat([garbage, obs[:, :1]], dim=1),
-                                   torch.cat([garbage[..., :ACT_DIM], act[:, :1]], dim=1),
+                                   torch.cat([torch.full((3, window - 1, width), float("nan")),
+                                              act[:, :1]], dim=1),
                                    torch.ones(3, dtype=torch.long))
         torch.testing.assert_close(raw, streamed[:, 0], rtol=1e-5, atol=1e-6)
 

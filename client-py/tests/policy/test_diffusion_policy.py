@@ -90,3 +90,28 @@ def test_controller_replans_every_n_action_steps_and_is_seeded(trained_policy):
         torch.from_numpy(np.stack([observations[0]] * 2))[None], torch.Generator().manual_seed(11)
     )[0].numpy()
     np.testing.assert_array_equal(actions[:4], first_plan)
+
+
+def test_the_plan_is_what_the_controller_does_next_within_its_chunk(trained_policy):
+    policy = DiffusionPolicy.from_checkpoint(trained_policy["path"])
+    observations = reach_episodes(1, seed=6)[0]["state"][:12]
+    controller = PolicyController(policy, seed=0)
+    controller.reset(3)
+    config = policy.config
+    # the plan from every step has the same length: the sequence's rows from the current step
+    assert controller.plan_steps == config.horizon - config.n_obs_steps + 1 - (config.n_action_steps - 1)
+    actions, plans = [], []
+    for obs in observations:
+        actions.append(controller.act(obs))
+        plans.append(controller.planned_actions())
+    plans = np.stack(plans)
+    assert plans.shape == (12, controller.plan_steps, ACTION_DIM)
+    np.testing.assert_array_equal(plans[:, 0], np.stack(actions))
+    for t in range(11):
+        if (t + 1) % config.n_action_steps:  # the next step executes from the same chunk
+            np.testing.assert_array_equal(plans[t, 1], actions[t + 1])
+            np.testing.assert_array_equal(plans[t, 1:], plans[t + 1, :-1])
+    # replanning: the next chunk's plan is a new sample, not the old tail
+    assert not np.allclose(plans[config.n_action_steps - 1, 1], actions[config.n_action_steps])
+    with pytest.raises(RuntimeError, match="before the first act"):
+        PolicyController(policy).planned_actions()

@@ -35,7 +35,7 @@ def policy_identity(preset: Preset, task: str) -> dict:
 
 def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     from policystop.collect import collect
-    from policystop.data import EpisodeStore
+    from policystop.data import PLANNED_ACTION_KEY, EpisodeStore
     from policystop.policy.config import PolicyConfig
     from policystop.policy.rollout import rollout
     from policystop.policy.train import train
@@ -61,7 +61,8 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
         rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
                          CALIBRATION_SEED_START))
     for name, out, n, start in rollouts:
-        Stage(paths, name, {"episodes": n, "seed_start": start,
+        # the plans recorded with each step (`data/planned_action`) are part of the output
+        Stage(paths, name, {"episodes": n, "seed_start": start, "records": [PLANNED_ACTION_KEY],
                             "policy": policy_identity(preset, task)},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
@@ -92,11 +93,11 @@ def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, 
     from policystop.policy.labels import is_normal
 
     preset, seed = config.preset, config.seed
-    demos = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.demos)]
+    demos = [Trajectory.of(e) for e in EpisodeStore(paths.demos)]
     if preset.calibration_source == "demonstrations":
         demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
     else:
-        calibration = [Trajectory(e.state, e.action) for e in EpisodeStore(paths.calibration)
+        calibration = [Trajectory.of(e) for e in EpisodeStore(paths.calibration)
                        if is_normal(e.meta)]
     return demos, calibration
 

@@ -50,7 +50,7 @@ class Preset:
     # PolicyConfig fields that differ from the defaults, per task.
     policy_overrides: dict[str, dict] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
-                              "tranad", "envelope", "phase_novelty")
+                              "tranad", "envelope", "phase_novelty", "plan_forecast")
     # made and calibrated after their components; evaluated and guarded like the kinds
     combinations: tuple[Combination, ...] = (PHASE_NOVELTY_OR_ENVELOPE,)
 

@@ -61,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def read_normal_episodes(path: str | Path) -> list[Trajectory]:
     """The store's safe successes (`policy.labels.is_normal`): detectors learn normal behaviour
     from them, and only they calibrate a false-stop bound."""
-    return [Trajectory(e.state, e.action) for e in EpisodeStore(path) if is_normal(e.meta)]
+    return [Trajectory.of(e) for e in EpisodeStore(path) if is_normal(e.meta)]
 
 
 def data_sha256(episodes: list[Trajectory]) -> str:

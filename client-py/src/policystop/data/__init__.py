@@ -20,6 +20,8 @@ Public API::
     repair(path) -> int                            trim an interrupted store, returns its episode count
 """
 
-from policystop.data.store import Episode, EpisodeStore, EpisodeWriter, StoreError, repair
+from policystop.data.store import (PLANNED_ACTION_KEY, Episode, EpisodeStore, EpisodeWriter,
+                                   StoreError, repair)
 
-__all__ = ["Episode", "EpisodeStore", "EpisodeWriter", "StoreError", "repair"]
+__all__ = ["PLANNED_ACTION_KEY", "Episode", "EpisodeStore", "EpisodeWriter", "StoreError",
+           "repair"]

@@ -6,6 +6,7 @@ Layout (docs/dataset-format.md)::
       .zattrs                  store attributes (task, generator, ...) + the commit record
       data/state   [N, obs]    float32; state[t] is the observation before action[t]
       data/action  [N, act]    float32
+      data/planned_action [N, H, act]  optional: the policy's plan from each step (H actions)
       data/<key>   [N, ...]    optional extra per-step arrays (rollout info signals)
       meta/episode_ends [E]    int64, cumulative end index of each episode
       meta/length  [E]         int64, written by the writer
@@ -40,6 +41,9 @@ COMMIT_ATTR = "policystop_committed_episodes"
 REQUIRED_META = ("seed", "success")
 STEP_CHUNK_ROWS = 8192  # rows per chunk of a per-step array: a few hundred kB, fast appends
 EPISODE_CHUNK = 4096
+# The policy's planned chunk at each step, [T, H, act]: the action executed at the step, then the
+# H - 1 actions it intended next (policy rollouts record it; demonstrations have none).
+PLANNED_ACTION_KEY = "planned_action"
 DEFAULT_DTYPES = {"state": np.float32, "action": np.float32, "seed": np.int64, "success": np.bool_}
 
 

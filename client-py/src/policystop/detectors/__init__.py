@@ -1,5 +1,6 @@
 """The stopping detectors behind one interface (`Detector`), exported as bundles: the paper's six,
-the physical envelope (the baseline every detector must beat) and phase-conditioned novelty.
+the physical envelope (the baseline every detector must beat), phase-conditioned novelty and the
+plan forecast (the envelope of the states the policy's planned chunk leads to).
 
     detector = make_detector("wm_mvt_flow", epochs_scale=0.5)
     detector.fit(train_episodes, val_episodes, seed=0)     # demonstrations only
@@ -18,13 +19,14 @@ from policystop.detectors.common import MAX_EPISODE_STEPS, Trajectory, split_tra
 from policystop.detectors.mlp_ensemble import MLPEnsembleDetector
 from policystop.detectors.mvt_flow import MVTFlowDetector
 from policystop.detectors.phase_novelty import PhaseNoveltyDetector
+from policystop.detectors.plan_forecast import PlanForecastDetector
 from policystop.detectors.tranad import TranADDetector
 from policystop.detectors.vae import VAEDetector
 from policystop.detectors.wm_mvt_flow import WMMVTFlowDetector
 
 DETECTORS: dict[str, type[Detector]] = {cls.kind: cls for cls in (
     MLPEnsembleDetector, CNNEnsembleDetector, MVTFlowDetector, WMMVTFlowDetector, VAEDetector,
-    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector)}
+    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector, PlanForecastDetector)}
 KINDS = tuple(DETECTORS)
 
 

@@ -37,6 +37,9 @@ class Detector(ABC):
     kind: ClassVar[str]
     aggregation: ClassVar[str]  # "instantaneous" or "running_max", applied by the server
     config_class: ClassVar[type[DetectorConfig]]
+    # Planned actions per step the module reads beside the executed one (the manifest's
+    # plan_steps): 0 for every kind that looks only at what was done
+    plan_steps: int = 0
 
     def __init__(self, config: DetectorConfig | None = None):
         self.config = config if config is not None else self.config_class()
@@ -60,7 +63,8 @@ class Detector(ABC):
 
     def score_prefixes(self, episode: Trajectory) -> np.ndarray:
         """Aggregated prefix scores [T] of one episode, as the server would report them."""
-        return score_episodes(self._trained(), [episode], self.aggregation, self.config.horizon)[0]
+        return score_episodes(self._trained(), [episode], self.aggregation, self.config.horizon,
+                              plan_steps=self.plan_steps)[0]
 
     def export(self, directory: str | os.PathLike, training: dict[str, Any] | None = None) -> Path:
         """Writes the bundle `directory` (named after the detector) with no calibration yet."""
@@ -68,7 +72,7 @@ class Detector(ABC):
         manifest = Manifest(kind=self.kind, obs_dim=module.scaler.obs_offset.numel(),
                             act_dim=module.scaler.act_offset.numel(),
                             max_horizon=self.config.horizon, aggregation=self.aggregation,
-                            training={**self.training_info, **(training or {})})
+                            plan_steps=self.plan_steps, training={**self.training_info, **(training or {})})
         return write_bundle(directory, to_torchscript(module), manifest)
 
     def _trained(self) -> nn.Module:
@@ -86,11 +90,12 @@ def to_torchscript(module: nn.Module) -> torch.jit.ScriptModule:
 @torch.no_grad()
 def score_episodes(module: nn.Module | torch.jit.ScriptModule, episodes: Sequence[Trajectory],
                    aggregation: str, horizon: int = MAX_EPISODE_STEPS,
-                   batch_size: int = 16) -> list[np.ndarray]:
-    """Aggregated prefix scores of each episode through `module.forward` (eager or TorchScript)."""
+                   batch_size: int = 16, plan_steps: int = 0) -> list[np.ndarray]:
+    """Aggregated prefix scores of each episode through `module.forward` (eager or TorchScript);
+    `plan_steps` as the module's manifest declares."""
     scores: list[np.ndarray] = []
     for start in range(0, len(episodes), batch_size):
-        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon)
+        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps)
         steps = int(lengths.max())
         raw = module(obs[:, :steps], act[:, :steps], lengths)
         # a running max is causal too, so a ragged batch's padded tail changes no valid step

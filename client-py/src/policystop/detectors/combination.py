@@ -20,6 +20,10 @@ is stopped by the combination with probability <= alpha/2 + alpha/2 = alpha.
 
 It streams: `stream_spec()` = (max(Wa, Wb), Sa + Sb + 2), the state holding both components'
 states and their running maxes, and `score_step` hands each component its last W rows.
+
+A component that reads the policy's plan (`plan_steps` > 0) makes the combination read it: the
+combination's act rows are the widest component's, and each component gets the leading part of
+each row that it declares (the executed action, then its own plan steps).
 """
 
 from __future__ import annotations
@@ -57,7 +61,8 @@ def _stream_spec(module: nn.Module, role: str) -> Tuple[int, int]:
 
 class EitherScorer(nn.Module):
     def __init__(self, component_a: nn.Module, component_b: nn.Module, aggregation_a: str,
-                 aggregation_b: str, horizon: int, thresholds_a: torch.Tensor | None = None,
+                 aggregation_b: str, horizon: int, act_width_a: int, act_width_b: int,
+                 thresholds_a: torch.Tensor | None = None,
                  thresholds_b: torch.Tensor | None = None):
         super().__init__()
         for aggregation in (aggregation_a, aggregation_b):
@@ -67,6 +72,8 @@ class EitherScorer(nn.Module):
         self.window_b, self.state_b = _stream_spec(component_b, ROLES[1])
         self.component_a = component_a
         self.component_b = component_b
+        self.act_width_a = act_width_a
+        self.act_width_b = act_width_b
         self.running_max_a = aggregation_a == "running_max"
         self.running_max_b = aggregation_b == "running_max"
         self.horizon = horizon
@@ -93,8 +100,8 @@ class EitherScorer(nn.Module):
     def component_scores(self, obs: torch.Tensor, act: torch.Tensor,
                          lengths: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """The components' aggregated prefix scores [B, T] each (what calibration thresholds)."""
-        a = self.component_a(obs, act, lengths)
-        b = self.component_b(obs, act, lengths)
+        a = self.component_a(obs, act[:, :, :self.act_width_a], lengths)
+        b = self.component_b(obs, act[:, :, :self.act_width_b], lengths)
         if self.running_max_a:
             a = torch.cummax(a, dim=1).values
         if self.running_max_b:
@@ -126,10 +133,11 @@ class EitherScorer(nn.Module):
         steps = obs.shape[1]
         sa, sb = self.state_a, self.state_b
         raw_a, next_a = self.component_a.score_step(
-            state[:, :sa], obs[:, steps - self.window_a:], act[:, steps - self.window_a:], lengths)
+            state[:, :sa], obs[:, steps - self.window_a:],
+            act[:, steps - self.window_a:, :self.act_width_a], lengths)
         raw_b, next_b = self.component_b.score_step(
-            state[:, sa:sa + sb], obs[:, steps - self.window_b:], act[:, steps - self.window_b:],
-            lengths)
+            state[:, sa:sa + sb], obs[:, steps - self.window_b:],
+            act[:, steps - self.window_b:, :self.act_width_b], lengths)
         first = lengths == 1  # the state is all zeros there: no running max yet
         a, b = raw_a, raw_b
         if self.running_max_a:
@@ -161,10 +169,12 @@ def combine_bundles(detector: str | os.PathLike, envelope: str | os.PathLike,
     if shape(manifest_a) != shape(manifest_b):
         raise BundleError(f"components disagree on (obs_dim, act_dim, max_horizon): "
                           f"{shape(manifest_a)} and {shape(manifest_b)}")
+    width = lambda m: m.act_dim * (1 + m.plan_steps)  # noqa: E731
     scorer = EitherScorer(module_a, module_b, manifest_a.aggregation, manifest_b.aggregation,
-                          manifest_a.max_horizon)
+                          manifest_a.max_horizon, width(manifest_a), width(manifest_b))
     manifest = Manifest(kind=KIND, obs_dim=manifest_a.obs_dim, act_dim=manifest_a.act_dim,
                         max_horizon=manifest_a.max_horizon, aggregation="instantaneous",
+                        plan_steps=max(manifest_a.plan_steps, manifest_b.plan_steps),
                         training={"combination": "detector OR envelope, alpha split",
                                   "components": [component_entry(role, directory, manifest)
                                                  for role, directory, _, manifest in loaded]})
@@ -173,14 +183,14 @@ def combine_bundles(detector: str | os.PathLike, envelope: str | os.PathLike,
 
 @torch.no_grad()
 def component_scores(module: nn.Module | torch.jit.ScriptModule, episodes: list[Trajectory],
-                     horizon: int, batch_size: int = 16
+                     horizon: int, plan_steps: int = 0, batch_size: int = 16
                      ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Each component's aggregated prefix scores of each episode, through the combination's
-    `component_scores` (eager or exported)."""
+    `component_scores` (eager or exported); `plan_steps` as its manifest declares."""
     scores_a: list[np.ndarray] = []
     scores_b: list[np.ndarray] = []
     for start in range(0, len(episodes), batch_size):
-        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon)
+        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps)
         steps = int(lengths.max())
         a, b = module.component_scores(obs[:, :steps], act[:, :steps], lengths)
         for i, n in enumerate(lengths.tolist()):

@@ -17,15 +17,38 @@ import numpy as np
 import torch
 from torch import nn
 
+from policystop.data import PLANNED_ACTION_KEY
 from policystop.horizon import MAX_EPISODE_STEPS
 
 
 
 class Trajectory(NamedTuple):
-    """One episode as detectors see it: obs[t] is the observation before act[t]."""
+    """One episode as detectors see it: obs[t] is the observation before act[t]; plan[t] is the
+    policy's planned chunk at step t (act[t] first), where the episode recorded one."""
 
     obs: np.ndarray  # [T, obs_dim]
     act: np.ndarray  # [T, act_dim]
+    plan: np.ndarray | None = None  # [T, H, act_dim]
+
+    @classmethod
+    def of(cls, episode) -> "Trajectory":
+        """The trajectory of a stored episode (`policystop.data.Episode`), its plan included."""
+        return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY))
+
+
+def planned_chunks(episode: Trajectory, steps: int) -> np.ndarray:
+    """[T, steps, act_dim]: the first `steps` actions of each step's plan. An episode without a
+    recorded plan (a demonstration) planned what it then did: its next actions, the last one held
+    past its end."""
+    if episode.plan is not None:
+        plan = np.asarray(episode.plan)
+        if plan.ndim != 3 or plan.shape[0] != len(episode.act) or plan.shape[1] < steps:
+            raise ValueError(f"plan of shape {plan.shape} does not hold {steps} planned actions "
+                             f"for each of {len(episode.act)} steps")
+        return plan[:, :steps]
+    act = np.asarray(episode.act)
+    rows = np.minimum(np.arange(len(act))[:, None] + np.arange(steps)[None, :], len(act) - 1)
+    return act[rows]
 
 
 def seed_everything(seed: int) -> torch.Generator:
@@ -48,22 +71,34 @@ def split_train_val(episodes: Sequence[Trajectory], val_fraction: float,
     return [episodes[i] for i in order[n_val:]], [episodes[i] for i in order[:n_val]]
 
 
+def module_actions(episode: Trajectory, plan_steps: int = 0) -> np.ndarray:
+    """The module contract's act rows (docs/bundle-format.md): the executed action, then, for a
+    bundle that declares `plan_steps` H > 0, the step's plan of H actions flattened: [T, Da*(1+H)]."""
+    act = np.asarray(episode.act, dtype=np.float32)
+    if plan_steps == 0:
+        return act
+    plan = planned_chunks(episode, plan_steps).reshape(len(act), -1)
+    return np.concatenate([act, plan.astype(np.float32)], axis=1)
+
+
 def pad_episodes(episodes: Sequence[Trajectory], horizon: int = MAX_EPISODE_STEPS,
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Stacks episodes into zero-padded obs [E,H,Do], act [E,H,Da] and lengths [E] (int64).
+                 plan_steps: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stacks episodes into zero-padded obs [E,H,Do], act [E,H,Da*(1+plan_steps)] (the module
+    contract's rows, `module_actions`) and lengths [E] (int64).
 
     Steps beyond `horizon` are dropped: the study's episodes never exceed 200 steps.
     """
     lengths = torch.tensor([min(len(e.obs), horizon) for e in episodes], dtype=torch.int64)
     if (lengths < 1).any():
         raise ValueError("empty episode")
-    obs_dim, act_dim = episodes[0].obs.shape[1], episodes[0].act.shape[1]
+    obs_dim = episodes[0].obs.shape[1]
+    act_width = episodes[0].act.shape[1] * (1 + plan_steps)
     obs = torch.zeros(len(episodes), horizon, obs_dim)
-    act = torch.zeros(len(episodes), horizon, act_dim)
+    act = torch.zeros(len(episodes), horizon, act_width)
     for i, e in enumerate(episodes):
         n = int(lengths[i])
         obs[i, :n] = torch.as_tensor(np.asarray(e.obs[:n], dtype=np.float32))
-        act[i, :n] = torch.as_tensor(np.asarray(e.act[:n], dtype=np.float32))
+        act[i, :n] = torch.as_tensor(module_actions(e, plan_steps)[:n])
     return obs, act, lengths
 
 

@@ -82,9 +82,9 @@ class TimeIndexedScorer(nn.Module):
         return scores, state
 
 
-def validation_record(scorer: TimeIndexedScorer, val: Sequence[Trajectory], aggregation: str
-                      ) -> dict[str, Any]:
+def validation_record(scorer: TimeIndexedScorer, val: Sequence[Trajectory], aggregation: str,
+                      plan_steps: int = 0) -> dict[str, Any]:
     """What a fitted but untrained kind records in place of a selected epoch: the median final
     score of the validation demonstrations."""
-    scores = score_episodes(scorer, val, aggregation, scorer.horizon)
+    scores = score_episodes(scorer, val, aggregation, scorer.horizon, plan_steps=plan_steps)
     return {"best_epoch": 0, "best_val_loss": float(np.median([s[-1] for s in scores]))}

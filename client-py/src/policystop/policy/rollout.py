@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from policystop.data import Episode, EpisodeWriter
+from policystop.data import PLANNED_ACTION_KEY, Episode, EpisodeWriter
 from policystop.envs import INFO_KEYS
 from policystop.envs.registry import env_id_of
 from policystop.horizon import MAX_EPISODE_STEPS
@@ -40,7 +40,8 @@ def _step_array(values: list) -> np.ndarray:
 def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episode:
     """One recorded episode: obs and action per step (the action as the policy gave it; the env
     clips it to [-1, 1]), every documented `info` signal under `data` (the info of the step that
-    executed the action), seed and labels under `meta`."""
+    executed the action), the policy's plan from each step under `data/planned_action`
+    [T, plan_steps, act_dim], seed and labels under `meta`."""
     return run_rendered_episode(env, controller, seed, frames_at=())[0]
 
 
@@ -50,7 +51,7 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
     (the env made with render_mode="rgb_array"), as the guard renders its own."""
     obs, _ = env.reset(seed=seed)
     controller.reset(seed)
-    states, actions = [], []
+    states, actions, plans = [], [], []
     frames: dict[int, np.ndarray] = {}
     infos: dict[str, list] = {key: [] for key in INFO_KEYS}
     for t in range(MAX_EPISODE_STEPS):
@@ -59,6 +60,7 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
         action = controller.act(obs)
         states.append(np.asarray(obs, dtype=np.float32))
         actions.append(action)
+        plans.append(controller.planned_actions())
         obs, _, terminated, truncated, info = env.step(action)
         for key in INFO_KEYS:
             infos[key].append(info[key])
@@ -69,7 +71,7 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
     return Episode(
         state=np.stack(states),
         action=np.stack(actions).astype(np.float32),
-        data=signals,
+        data={**signals, PLANNED_ACTION_KEY: np.stack(plans).astype(np.float32)},
         meta={
             "seed": seed,
             "success": bool(signals["success"].any()),
