@@ -1,7 +1,7 @@
 """Selects the variant of a detector kind on validation data only: the policy's calibration rollouts.
 
     .venv/bin/python scripts/detector_variants.py --workdir runs/paper --task feeding \
-        --out docs/results/variants/feeding.json
+        --out docs/results/variants/feeding.json [--dynamics runs/paper/feeding/dynamics.zarr]
 
 Reads a benchmark workdir after its policy stage (`<workdir>/<task>/demos.zarr` and
 `calibration.zarr`, the rollouts on seeds 200000...: disjoint from the test seeds). Each variant is
@@ -17,8 +17,7 @@ prints:
 
 The test rollouts are never read. The thresholds come from the same rollouts' safe successes, so
 the false stops printed here are optimistic; the positives' numbers are not (no positive sets a
-threshold). The criterion is the mean time-matched AUROC, except for `plan_forecast`, which exists
-to stop before the harm: unsafe rollouts stopped before harm, ties broken by the mean AUROC.
+threshold). The criterion is the mean time-matched AUROC, except for `plan_forecast` (`criterion`).
 """
 
 from __future__ import annotations
@@ -44,16 +43,19 @@ VARIANTS = {
     "phase_novelty": [dict(pool=pool, neighbours=k, motion=motion, action=action)
                       for pool, k, (motion, action) in itertools.product(
                           (2, 5, 10), (1, 5), ((False, False), (True, False), (True, True)))],
-    "plan_forecast": [dict(plan_steps=h, error_inflation=inflate)
-                      for h, inflate in itertools.product((2, 4, 8), (True, False))],
+    # "rollouts": whether the forward model also learns from the unlabelled --dynamics rollouts
+    "plan_forecast": [dict(judge=judge, plan_steps=h, error_inflation=inflate, rollouts=rollouts)
+                      for judge, rollouts, h, inflate in itertools.product(
+                          ("envelope", "nearest"), (False, True), (4, 8), (True, False))],
 }
 
 
 def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
-                     alpha: float, seed: int) -> dict:
+                     alpha: float, seed: int, dynamics: list) -> dict:
     started = time.perf_counter()
-    detector = make_detector(kind, **config)
-    detector.fit(train, val, seed=seed)
+    settings = {k: v for k, v in config.items() if k != "rollouts"}
+    detector = make_detector(kind, **settings)
+    detector.fit(train, val, seed=seed, dynamics=dynamics if config.get("rollouts") else ())
     episodes = [Trajectory.of(e) for e in rollouts]
     scores = score_episodes(detector.module, episodes, detector.aggregation,
                             plan_steps=detector.plan_steps)
@@ -79,9 +81,15 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
     }
 
 
-def criterion(kind: str, result: dict) -> tuple:
+def criterion(kind: str, result: dict, alpha: float) -> tuple:
+    """What selects a variant. `plan_forecast` exists to stop before the harm, so the unsafe
+    rollouts it stops before their harm, among the variants whose in-sample false stops stay
+    within alpha of the safe successes (they calibrated the thresholds, so more is a warning)."""
     auroc = result["criterion_mean_time_matched_auroc_20_100"] or -1.0
-    return (result["unsafe_stopped_before_harm"], auroc) if kind == "plan_forecast" else (auroc,)
+    if kind != "plan_forecast":
+        return (auroc,)
+    within = result["safe_successes_stopped"] <= alpha * result["safe_successes"]
+    return (within, result["unsafe_stopped_before_harm"], auroc)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,16 +100,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
+    parser.add_argument("--dynamics", type=Path,
+                        help="unlabelled policy rollouts (a store on other seeds than the "
+                             "calibration's) for the variants whose forward model learns from them")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     root = args.workdir / args.task
     demos = [Trajectory.of(e) for e in EpisodeStore(root / "demos.zarr")]
     train, val = split_train_val(demos, 0.1, args.seed)  # the benchmark's own split
     rollouts = EpisodeStore(root / "calibration.zarr")
+    dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     results = []
     for kind in args.kinds.split(","):
         for config in VARIANTS[kind]:
-            result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed)
+            if config.get("rollouts") and not dynamics:
+                continue
+            result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed,
+                                      dynamics)
             results.append(result)
             auroc = " ".join("  –  " if v is None else f"{v:.3f}"
                              for v in result["time_matched_auroc"].values())
@@ -114,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{result['safe_successes']}",
                   flush=True)
     for kind in args.kinds.split(","):
-        best = max((r for r in results if r["kind"] == kind), key=lambda r: criterion(kind, r))
+        best = max((r for r in results if r["kind"] == kind),
+                   key=lambda r: criterion(kind, r, args.alpha))
         print(f"selected {kind}: {json.dumps(best['config'])}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

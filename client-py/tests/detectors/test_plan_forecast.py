@@ -56,10 +56,56 @@ def test_a_plan_leading_away_raises_the_score_before_it_is_executed(trained):
     np.testing.assert_allclose(detector.score_prefixes(episode), scores_honest, rtol=1e-6)
 
 
-def test_the_imagined_band_is_wider_where_the_forecast_errs(trained):
-    scorer = trained["plan_forecast"].module
-    inv_sigma = scorer.inv_sigma  # [horizon, H + 1, Do]
-    assert inv_sigma.shape[1] == trained["plan_forecast"].plan_steps + 1
+def test_the_imagined_band_is_wider_where_the_forecast_errs(demos):
+    from policystop.detectors import make_detector
+
+    train, val = demos
+    inflated = make_detector("plan_forecast", error_inflation=True, epochs=5, hidden=32, layers=2)
+    inflated.fit(train, val, seed=0)
+    inv_sigma = inflated.module.inv_sigma  # [horizon, H + 1, Do]
+    assert inv_sigma.shape[1] == inflated.plan_steps + 1
     # h = 0 is the observation itself (the envelope's band); every lookahead is at most as tight
     assert torch.all(inv_sigma[:, 1:] <= inv_sigma[:, :1] + 1e-6)
     assert torch.any(inv_sigma[:, -1] < inv_sigma[:, 0])
+    plain = make_detector("plan_forecast", error_inflation=False, epochs=5, hidden=32, layers=2)
+    plain.fit(train, val, seed=0)
+    torch.testing.assert_close(plain.module.inv_sigma[:, 1:],
+                               plain.module.inv_sigma[:, :1].expand_as(plain.module.inv_sigma[:, 1:]))
+
+
+def test_the_nearest_judge_streams_like_its_full_prefix_and_sees_the_plan(demos, tmp_path):
+    from policystop.bundle import load_bundle
+    from policystop.detectors import make_detector
+
+    train, val = demos
+    detector = make_detector("plan_forecast", judge="nearest", epochs=5, hidden=32, layers=2,
+                             bank_size=32)
+    detector.fit(train, val, seed=0)
+    module, manifest = load_bundle(detector.export(tmp_path / "nearest"))
+    assert manifest.plan_steps == detector.plan_steps
+    episode = episodes(seed=9, n=1)[0]
+    obs, act, lengths = pad_episodes([episode], plan_steps=detector.plan_steps)
+    steps = int(lengths[0])
+    with torch.no_grad():
+        full = module(obs[:, :steps], act[:, :steps], lengths)
+        streamed = torch.stack([module.score_step(torch.zeros(1, 1), obs[:, k - 1:k],
+                                                  act[:, k - 1:k], torch.tensor([k]))[0]
+                                for k in range(1, steps + 1)], dim=1)
+        eager = detector.module(obs[:, :steps], act[:, :steps], lengths)
+    torch.testing.assert_close(streamed, full, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(eager, full, rtol=1e-5, atol=1e-5)
+    deviant = planned_chunks(episode, detector.plan_steps).copy()
+    deviant[20:, 1:] += 4.0
+    pushed = detector.score_prefixes(Trajectory(episode.obs, episode.act, deviant))
+    assert pushed[20] > detector.score_prefixes(episode)[20]
+
+
+def test_rollouts_teach_only_a_kind_that_learns_dynamics(demos):
+    from policystop.detectors import make_detector
+
+    train, val = demos
+    with pytest.raises(ValueError, match="takes no rollouts"):
+        make_detector("envelope").fit(train, val, seed=0, dynamics=train[:2])
+    detector = make_detector("plan_forecast", epochs=2, hidden=16, layers=1)
+    info = detector.fit(train, val, seed=0, dynamics=episodes(seed=12, n=6, anomalous=True))
+    assert info["n_dynamics_rollouts"] == 6

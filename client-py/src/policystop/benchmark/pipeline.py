@@ -14,8 +14,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from policystop.benchmark.demonstration import demonstration_figure
-from policystop.benchmark.presets import (CALIBRATION_SEED_START, TEST_SEED_START,
-                                          BenchmarkConfig, Combination, Preset)
+from policystop.benchmark.presets import (CALIBRATION_SEED_START, DYNAMICS_SEED_START,
+                                          TEST_SEED_START, BenchmarkConfig, Combination, Preset)
 from policystop.benchmark.reports import (benchmark_summary, write_deployment, write_policy_report,
                                           write_summary)
 from policystop.benchmark.stages import Stage, TaskPaths, log
@@ -60,6 +60,9 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     if preset.calibration_source == "rollouts":
         rollouts.append(("rollout-calibration", paths.calibration, preset.calibration_episodes,
                          CALIBRATION_SEED_START))
+    if preset.dynamics_episodes:
+        rollouts.append(("rollout-dynamics", paths.dynamics, preset.dynamics_episodes,
+                         DYNAMICS_SEED_START))
     for name, out, n, start in rollouts:
         # the plans recorded with each step (`data/planned_action`) are part of the output
         Stage(paths, name, {"episodes": n, "seed_start": start, "records": [PLANNED_ACTION_KEY],
@@ -69,7 +72,10 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
 
 
 def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stage:
+    from policystop.detectors import DETECTORS
+
     preset = config.preset
+    learns = preset.dynamics_episodes > 0 and DETECTORS[kind].learns_dynamics
     return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
                                              "epochs_scale": preset.detector_epochs_scale,
                                              "seed": config.seed, "alpha": preset.alpha,
@@ -81,7 +87,8 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
                                              # thresholds from policy rollouts follow the policy
                                              "policy": (policy_identity(preset, paths.task)
                                                         if preset.calibration_source == "rollouts"
-                                                        else None)},
+                                                        or learns else None),
+                                             "dynamics": preset.dynamics_episodes if learns else 0},
                  [paths.bundle(kind)])
 
 
@@ -105,7 +112,8 @@ def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, 
 def train_detectors(paths: TaskPaths, config: BenchmarkConfig, kinds: list[str]) -> None:
     """Fit, export and calibrate `kinds` one after the other, each as its own stage."""
     from policystop.calibrate import calibrate_bundle
-    from policystop.detectors import make_detector, split_train_val
+    from policystop.data import EpisodeStore
+    from policystop.detectors import Trajectory, make_detector, split_train_val
 
     preset, seed = config.preset, config.seed
     demos, calibration = detector_episodes(paths, config)
@@ -113,7 +121,9 @@ def train_detectors(paths: TaskPaths, config: BenchmarkConfig, kinds: list[str])
     for kind in kinds:
         def fit_and_export(kind: str = kind) -> None:
             detector = make_detector(kind, epochs_scale=preset.detector_epochs_scale)
-            detector.fit(train_set, val_set, seed=seed)
+            dynamics = ([Trajectory.of(e) for e in EpisodeStore(paths.dynamics)]
+                        if preset.dynamics_episodes and detector.learns_dynamics else [])
+            detector.fit(train_set, val_set, seed=seed, dynamics=dynamics)
             detector.export(paths.bundle(kind), training={"data": str(paths.demos), "task": paths.task})
             calibrate_bundle(paths.bundle(kind), calibration, preset.alpha,
                              preset.calibration_source, seed=seed)

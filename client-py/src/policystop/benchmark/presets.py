@@ -9,6 +9,9 @@ from policystop.envs.registry import TASKS
 
 TEST_SEED_START = 100_000  # the study's test seeds 100000-100199
 CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration seeds
+# Unlabelled rollouts a forecasting kind learns the task's dynamics from (`learns_dynamics`):
+# disjoint from the others, so that neither the thresholds nor the test set are fitted on
+DYNAMICS_SEED_START = 300_000
 
 # "policy": demonstrations, policy, test and calibration rollouts, the policy report;
 # "prepare": that and the calibrated bundles; "evaluate": what needs the server; "all": both.
@@ -47,6 +50,9 @@ class Preset:
     calibration_source: str
     # Share of the demonstrations held out for calibration in the offline mode.
     calibration_holdout: float = 0.2
+    # Unlabelled policy rollouts for the kinds that learn dynamics from them (0: none recorded,
+    # those kinds learn from the demonstrations alone).
+    dynamics_episodes: int = 0
     # PolicyConfig fields that differ from the defaults, per task.
     policy_overrides: dict[str, dict] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
@@ -75,7 +81,8 @@ PRESETS = {
     "smoke": Preset(demos={t: 20 for t in TASKS}, policy_iters={t: 4 for t in TASKS},
                     test_episodes=12,
                     calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
-                    alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.45),
+                    alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.45,
+                    dynamics_episodes=4),
     # The embedded default: reduced counts and epochs, sized for one task on a 2-core machine.
     # A third of the paper's iterations at three times its learning rate: on Feeding the policy
     # then succeeds about half the time (150 demonstrations at the paper's rate: 10 of 60 seeds).
@@ -85,7 +92,8 @@ PRESETS = {
     "small": Preset(demos={t: 250 for t in TASKS}, policy_iters={t: 2000 for t in TASKS},
                     policy_overrides={t: {"learning_rate": 3e-4} for t in TASKS},
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
-                    guard_episodes=30, alpha=0.1, calibration_source="rollouts"),
+                    guard_episodes=30, alpha=0.1, calibration_source="rollouts",
+                    dynamics_episodes=200),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},
@@ -101,7 +109,7 @@ PRESETS = {
                     # the combination's alpha/2 needs (39 conformal), hence 200.
                     test_episodes=200, calibration_episodes=200,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
-                    calibration_source="rollouts"),
+                    calibration_source="rollouts", dynamics_episodes=200),
 }
 
 

@@ -42,6 +42,10 @@ class TaskPaths:
     def calibration(self) -> Path:
         return self.root / "calibration.zarr"
 
+    @property
+    def dynamics(self) -> Path:
+        return self.root / "dynamics.zarr"
+
     def bundle(self, kind: str) -> Path:
         return self.models / f"{self.task}-{kind}"
 

@@ -40,19 +40,29 @@ class Detector(ABC):
     # Planned actions per step the module reads beside the executed one (the manifest's
     # plan_steps): 0 for every kind that looks only at what was done
     plan_steps: int = 0
+    # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics from
+    # (never their labels): only a kind that forecasts needs them
+    learns_dynamics: ClassVar[bool] = False
 
     def __init__(self, config: DetectorConfig | None = None):
         self.config = config if config is not None else self.config_class()
         self.module: nn.Module | None = None  # the contract module, set by fit
         self.training_info: dict[str, Any] = {}
+        self.dynamics: list[Trajectory] = []  # unlabelled rollouts of the last fit
 
-    def fit(self, train: Sequence[Trajectory], val: Sequence[Trajectory],
-            seed: int) -> dict[str, Any]:
-        """Trains on `train`, selects the epoch by the loss on `val` (demonstrations only)."""
+    def fit(self, train: Sequence[Trajectory], val: Sequence[Trajectory], seed: int,
+            dynamics: Sequence[Trajectory] = ()) -> dict[str, Any]:
+        """Trains on `train`, selects the epoch by the loss on `val` (demonstrations only).
+        `dynamics`: unlabelled policy rollouts, for a kind that `learns_dynamics` (what the
+        robot's motions do, never what is normal)."""
+        if dynamics and not self.learns_dynamics:
+            raise ValueError(f"{self.kind} learns from demonstrations only; it takes no rollouts")
+        self.dynamics = [Trajectory(e.obs, e.act) for e in dynamics]  # what was done, not planned
         started = time.perf_counter()
         self.module = self._fit(list(train), list(val), seed).eval()
         self.training_info.update(
             kind=self.kind, seed=seed, n_train=len(train), n_val=len(val),
+            **({"n_dynamics_rollouts": len(dynamics)} if self.learns_dynamics else {}),
             train_seconds=round(time.perf_counter() - started, 1),
             config=dataclasses.asdict(self.config))
         return self.training_info

@@ -20,9 +20,12 @@ pressing; docs/results/stop-before-harm.md), and a stop at the step before is mo
 well. Scoring the plan moves the stop to the step where the policy decides on the motion, which
 is several steps before it is made.
 
-It is trained without failure labels (demonstrations only; a demonstration's plan is what it did
-next), streams through `score_step` from the step alone (window 1, no state), and its per-step
-cost is one small MLP pass whatever t. Its module reads each step's action row extended by the
+It is trained without failure labels. The band (what is normal) comes from demonstrations only;
+the forward model (what a motion does) from demonstrations, where a plan is what was done next,
+and, when `fit` is given them, from unlabelled policy rollouts with their executed actions: a
+demonstrator that backs off before touching the face shows no model how an impact comes about,
+and the policy's own rollouts do, labels unread. It streams through `score_step` from the step
+alone (window 1, no state), and its per-step cost is one small MLP pass whatever t. Its module reads each step's action row extended by the
 plan (the manifest's `plan_steps`, docs/bundle-format.md), which StopCheck's `Step.planned_actions`
 carries.
 """
@@ -37,24 +40,37 @@ from torch import nn
 
 from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         planned_chunks, scaled_epochs, seed_everything)
+                                         planned_chunks, scaled_epochs, seed_everything,
+                                         split_train_val)
 from policystop.detectors.envelope import held_observations, pooled_statistics
+from policystop.detectors.phase_novelty import step_banks
 from policystop.detectors.time_indexed import TimeIndexedScorer, validation_record
 
 
 @dataclasses.dataclass
 class PlanForecastConfig(DetectorConfig):
-    plan_steps: int = 8  # the diffusion policy's plan from every step (policy.runner.plan_steps_of)
+    # planned actions read from every step's plan (the diffusion policy has 8,
+    # policy.runner.plan_steps_of); variants on validation rollouts: docs/results/stop-before-harm.md
+    plan_steps: int = 4
     hidden: int = 256
     layers: int = 3
-    epochs: int = 60
+    # the best epoch on held-out episodes is kept; the embedded default's epochs_scale 0.1 gives
+    # the 60 its variants were selected with
+    epochs: int = 600
     lr: float = 1e-3
     weight_decay: float = 1e-5
     batch_size: int = 512
     pool: int = 5  # as the envelope's
     min_sigma_share: float = 0.05  # as the envelope's
     # widen each imagined feature's band by the forward model's held-out error at that lookahead
-    error_inflation: bool = True
+    # (it hid the forecast force it was meant to show, on the validation rollouts)
+    error_inflation: bool = False
+    # how an imagined state is judged: "envelope" (per feature, the demonstrations' band at its
+    # step) or "nearest" (the Chebyshev distance to the nearest demonstration state taken within
+    # `pool` steps of its step: every feature close at once, so a tool near the face is judged
+    # against the demonstrations that were near the face)
+    judge: str = "nearest"
+    bank_size: int = 256  # "nearest": demonstration states kept per step
 
 
 class ForwardModel(nn.Module):
@@ -79,12 +95,16 @@ class ForwardModel(nn.Module):
 
 class PlanForecastScorer(TimeIndexedScorer):
     def __init__(self, scaler: FeatureScaler, model: ForwardModel, mean_n: torch.Tensor,
-                 inv_sigma: torch.Tensor):
+                 inv_sigma: torch.Tensor, bank: torch.Tensor, inv_error: torch.Tensor,
+                 nearest: bool):
         super().__init__(scaler, window=1, horizon=mean_n.shape[0])
         self.model = model
         self.plan_steps = model.plan_steps
+        self.nearest = nearest
         self.register_buffer("mean_n", mean_n.float())  # [horizon, Do], scaled
         self.register_buffer("inv_sigma", inv_sigma.float())  # [horizon, H + 1, Do], scaled
+        self.register_buffer("bank", bank.float())  # [horizon, K, Do] scaled ("nearest")
+        self.register_buffer("inv_error", inv_error.float())  # [H + 1, Do] ("nearest")
 
     def imagined(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """obs [N, Do], act rows [N, Da*(1+H)] -> scaled observations now and after each planned
@@ -100,6 +120,9 @@ class PlanForecastScorer(TimeIndexedScorer):
         states = self.imagined(obs[:, -1], act[:, -1])
         ahead = torch.arange(self.plan_steps + 1, device=obs.device)
         steps = (t[:, None] + ahead[None, :]).clamp(0, self.horizon - 1)  # [N, H + 1]
+        if self.nearest:
+            gap = (states[:, :, None, :] - self.bank[steps]).abs() * self.inv_error[None, :, None, :]
+            return gap.max(dim=3).values.min(dim=2).values.max(dim=1).values
         deviation = (states - self.mean_n[steps]).abs() * self.inv_sigma[steps, ahead[None, :]]
         return deviation.flatten(1).max(dim=1).values
 
@@ -132,6 +155,7 @@ class PlanForecastDetector(Detector):
     kind = "plan_forecast"
     aggregation = "running_max"
     config_class = PlanForecastConfig
+    learns_dynamics = True
 
     @property
     def plan_steps(self) -> int:
@@ -143,8 +167,12 @@ class PlanForecastDetector(Detector):
         generator = seed_everything(seed)
         scaler = FeatureScaler.standard(train)
         obs_dim, act_dim = train[0].obs.shape[1], train[0].act.shape[1]
-        x_obs, x_plan, y = forecast_samples(train, scaler, cfg.plan_steps)
-        v_obs, v_plan, v_y = forecast_samples(val, scaler, cfg.plan_steps)
+        # rollouts are split like the demonstrations: epoch selection and the error that widens
+        # the band see held-out episodes of both
+        fit_rollouts, held_rollouts = (split_train_val(self.dynamics, 0.1, seed)
+                                       if len(self.dynamics) >= 2 else (self.dynamics, []))
+        x_obs, x_plan, y = forecast_samples(train + fit_rollouts, scaler, cfg.plan_steps)
+        v_obs, v_plan, v_y = forecast_samples(val + held_rollouts, scaler, cfg.plan_steps)
         model = ForwardModel(obs_dim, act_dim, cfg.plan_steps, cfg.hidden, cfg.layers)
         # each (h, j) in units of its own spread, so that no feature dominates the fit
         target_scale = y.std(dim=0).clamp_min(1e-3)
@@ -176,8 +204,19 @@ class PlanForecastDetector(Detector):
         if not cfg.error_inflation:
             error_ahead[:] = 0.0
         sigma_eff = np.sqrt(sigma_n[:, None, :] ** 2 + error_ahead[None, :, :] ** 2)
+        if cfg.judge not in ("envelope", "nearest"):
+            raise ValueError(f"judge {cfg.judge!r} is neither 'envelope' nor 'nearest'")
+        nearest = cfg.judge == "nearest"
+        if nearest:
+            held_n = (held - scaler.obs_offset.numpy()) / scale
+            bank = step_banks(held_n, cfg.pool, cfg.bank_size, np.random.default_rng(seed))
+        else:
+            bank = np.zeros((cfg.horizon, 1, obs_dim))
+        # in scaled units a demonstration state's spread is about 1 per feature
+        inv_error = 1.0 / np.sqrt(1.0 + error_ahead ** 2)
         scorer = PlanForecastScorer(scaler, model, torch.as_tensor(mean_n),
-                                    torch.as_tensor(1.0 / sigma_eff))
+                                    torch.as_tensor(1.0 / sigma_eff), torch.as_tensor(bank),
+                                    torch.as_tensor(inv_error), nearest)
         self.training_info.update(
             best_epoch=best.best_epoch, best_val_loss=best.best_loss, n_samples=len(y),
             forecast_rmse_scaled=[round(float(v), 4) for v in error.mean(dim=1)])
