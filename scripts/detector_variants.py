@@ -46,15 +46,19 @@ VARIANTS = {
     # "rollouts": whether the forward model also learns from the unlabelled --dynamics rollouts
     "plan_forecast": [dict(judge=judge, plan_steps=h, error_inflation=inflate, rollouts=rollouts)
                       for judge, rollouts, h, inflate in itertools.product(
-                          ("envelope", "nearest"), (False, True), (4, 8), (True, False))],
+                          ("envelope", "nearest"), (False, True), (4, 8), (True, False))]
+    # averaging forecasters, after the single ones' operating point moved with bit-level
+    # differences in the rollouts they learnt from
+    + [dict(judge="envelope", plan_steps=h, error_inflation=False, rollouts=True, members=3)
+       for h in (4, 8)],
 }
 
 
 def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
-                     alpha: float, seed: int, dynamics: list) -> dict:
+                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
     started = time.perf_counter()
     settings = {k: v for k, v in config.items() if k != "rollouts"}
-    detector = make_detector(kind, **settings)
+    detector = make_detector(kind, epochs_scale=epochs_scale, **settings)
     detector.fit(train, val, seed=seed, dynamics=dynamics if config.get("rollouts") else ())
     episodes = [Trajectory.of(e) for e in rollouts]
     scores = score_episodes(detector.module, episodes, detector.aggregation,
@@ -99,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--kinds", default="envelope,phase_novelty")
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--epochs-scale", type=float, default=1.0,
+                        help="as the benchmark preset's detector_epochs_scale (small: 0.1)")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
@@ -116,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             if config.get("rollouts") and not dynamics:
                 continue
             result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed,
-                                      dynamics)
+                                      dynamics, args.epochs_scale)
             results.append(result)
             auroc = " ".join("  –  " if v is None else f"{v:.3f}"
                              for v in result["time_matched_auroc"].values())
@@ -136,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"workdir": str(args.workdir), "task": args.task,
                                         "alpha": args.alpha, "seed": args.seed,
+                                        "epochs_scale": args.epochs_scale,
                                         "milestones": list(MILESTONES), "variants": results},
                                        indent=2) + "\n")
     return 0

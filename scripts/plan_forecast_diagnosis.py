@@ -43,13 +43,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", required=True, type=Path)
     parser.add_argument("--dynamics", type=Path)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--epochs-scale", type=float, default=0.1,
+                        help="the embedded default's (0.1: the 60 epochs the variants used)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     root = args.workdir / "feeding"
     demos = [Trajectory.of(e) for e in EpisodeStore(root / "demos.zarr")]
     train, val = split_train_val(demos, 0.1, args.seed)
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
-    detector = make_detector("plan_forecast")
+    detector = make_detector("plan_forecast", epochs_scale=args.epochs_scale)
     detector.fit(train, val, seed=args.seed, dynamics=dynamics)
     scorer = detector.module
     calibration = EpisodeStore(root / "calibration.zarr")

@@ -51,7 +51,7 @@ from policystop.detectors.time_indexed import TimeIndexedScorer, validation_reco
 class PlanForecastConfig(DetectorConfig):
     # planned actions read from every step's plan (the diffusion policy has 8,
     # policy.runner.plan_steps_of); variants on validation rollouts: docs/results/stop-before-harm.md
-    plan_steps: int = 4
+    plan_steps: int = 8
     hidden: int = 256
     layers: int = 3
     # the best epoch on held-out episodes is kept; the embedded default's epochs_scale 0.1 gives
@@ -69,8 +69,11 @@ class PlanForecastConfig(DetectorConfig):
     # step) or "nearest" (the Chebyshev distance to the nearest demonstration state taken within
     # `pool` steps of its step: every feature close at once, so a tool near the face is judged
     # against the demonstrations that were near the face)
-    judge: str = "nearest"
+    judge: str = "envelope"
     bank_size: int = 256  # "nearest": demonstration states kept per step
+    # forward models averaged (each its own seed): a force spike one member imagines and the
+    # others do not is fitting noise, and averaging keeps it from setting or crossing thresholds
+    members: int = 3
 
 
 class ForwardModel(nn.Module):
@@ -93,8 +96,21 @@ class ForwardModel(nn.Module):
         return self.net(x).reshape(-1, self.plan_steps, self.obs_dim)
 
 
+class ForwardEnsemble(nn.Module):
+    """The members' mean forecast."""
+
+    def __init__(self, members: list[ForwardModel]):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.plan_steps = members[0].plan_steps
+
+    def forward(self, obs_n: torch.Tensor, plan_n: torch.Tensor) -> torch.Tensor:
+        forecasts = [member(obs_n, plan_n) for member in self.members]
+        return torch.stack(forecasts).mean(dim=0)
+
+
 class PlanForecastScorer(TimeIndexedScorer):
-    def __init__(self, scaler: FeatureScaler, model: ForwardModel, mean_n: torch.Tensor,
+    def __init__(self, scaler: FeatureScaler, model: ForwardEnsemble, mean_n: torch.Tensor,
                  inv_sigma: torch.Tensor, bank: torch.Tensor, inv_error: torch.Tensor,
                  nearest: bool):
         super().__init__(scaler, window=1, horizon=mean_n.shape[0])
@@ -164,7 +180,8 @@ class PlanForecastDetector(Detector):
     def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int
              ) -> PlanForecastScorer:
         cfg: PlanForecastConfig = self.config
-        generator = seed_everything(seed)
+        if cfg.members < 1:
+            raise ValueError(f"members {cfg.members} must be >= 1")
         scaler = FeatureScaler.standard(train)
         obs_dim, act_dim = train[0].obs.shape[1], train[0].act.shape[1]
         # rollouts are split like the demonstrations: epoch selection and the error that widens
@@ -173,25 +190,31 @@ class PlanForecastDetector(Detector):
                                        if len(self.dynamics) >= 2 else (self.dynamics, []))
         x_obs, x_plan, y = forecast_samples(train + fit_rollouts, scaler, cfg.plan_steps)
         v_obs, v_plan, v_y = forecast_samples(val + held_rollouts, scaler, cfg.plan_steps)
-        model = ForwardModel(obs_dim, act_dim, cfg.plan_steps, cfg.hidden, cfg.layers)
         # each (h, j) in units of its own spread, so that no feature dominates the fit
         target_scale = y.std(dim=0).clamp_min(1e-3)
-        optimiser = adamw(model.parameters(), cfg.lr, cfg.weight_decay)
-        best = BestOnValidation(model)
         epochs = scaled_epochs(cfg.epochs, cfg.epochs_scale)
-        for epoch in range(epochs):
-            model.train()
-            for rows in torch.randperm(len(y), generator=generator).split(cfg.batch_size):
-                loss = ((model(x_obs[rows], x_plan[rows]) - y[rows]) / target_scale).pow(2).mean()
-                optimiser.zero_grad()
-                loss.backward()
-                optimiser.step()
-            model.eval()
-            with torch.no_grad():
-                val_loss = ((model(v_obs, v_plan) - v_y) / target_scale).pow(2).mean().item()
-            best.update(epoch, val_loss)
-        best.restore()
-        model.eval()
+        members, selected = [], []
+        for member_seed in range(seed, seed + cfg.members):
+            generator = seed_everything(member_seed)
+            member = ForwardModel(obs_dim, act_dim, cfg.plan_steps, cfg.hidden, cfg.layers)
+            optimiser = adamw(member.parameters(), cfg.lr, cfg.weight_decay)
+            best = BestOnValidation(member)
+            for epoch in range(epochs):
+                member.train()
+                for rows in torch.randperm(len(y), generator=generator).split(cfg.batch_size):
+                    forecast = member(x_obs[rows], x_plan[rows])
+                    loss = ((forecast - y[rows]) / target_scale).pow(2).mean()
+                    optimiser.zero_grad()
+                    loss.backward()
+                    optimiser.step()
+                member.eval()
+                with torch.no_grad():
+                    val_loss = ((member(v_obs, v_plan) - v_y) / target_scale).pow(2).mean().item()
+                best.update(epoch, val_loss)
+            best.restore()
+            members.append(member.eval())
+            selected.append((best.best_epoch, best.best_loss))
+        model = ForwardEnsemble(members).eval()
         with torch.no_grad():
             error = (model(v_obs, v_plan) - v_y).pow(2).mean(dim=0).sqrt()  # [H, Do], scaled
         held = held_observations(train, cfg.horizon)
@@ -218,7 +241,8 @@ class PlanForecastDetector(Detector):
                                     torch.as_tensor(1.0 / sigma_eff), torch.as_tensor(bank),
                                     torch.as_tensor(inv_error), nearest)
         self.training_info.update(
-            best_epoch=best.best_epoch, best_val_loss=best.best_loss, n_samples=len(y),
+            best_epoch=[e for e, _ in selected], best_val_loss=float(np.mean([v for _, v in selected])),
+            n_samples=len(y),
             forecast_rmse_scaled=[round(float(v), 4) for v in error.mean(dim=1)])
         self.training_info["validation_median_score"] = validation_record(
             scorer, val, self.aggregation, cfg.plan_steps)["best_val_loss"]
