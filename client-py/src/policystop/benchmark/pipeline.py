@@ -77,6 +77,8 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
     preset = config.preset
     learns = preset.dynamics_episodes > 0 and DETECTORS[kind].learns_dynamics
     return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
+                                             # the kind's defaults: a changed default retrains
+                                             "config": asdict(DETECTORS[kind].config_class()),
                                              "epochs_scale": preset.detector_epochs_scale,
                                              "seed": config.seed, "alpha": preset.alpha,
                                              "demos": preset.demos[paths.task],

@@ -58,7 +58,9 @@ class Stage:
 
     def __init__(self, paths: TaskPaths, name: str, params: dict, outputs: list[Path]):
         self.record = paths.root / "stages" / f"{name}.json"
-        self.name, self.params, self.outputs = f"{paths.task}/{name}", params, outputs
+        # as the record will hold them (tuples become lists), so that an equal record compares equal
+        self.name, self.outputs = f"{paths.task}/{name}", outputs
+        self.params = json.loads(json.dumps(params))
 
     def done(self) -> bool:
         if not self.record.exists() or not all(p.exists() for p in self.outputs):
