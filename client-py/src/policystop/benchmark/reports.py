@@ -13,7 +13,8 @@ import subprocess
 from dataclasses import asdict
 from pathlib import Path
 
-from policystop.benchmark.presets import CALIBRATION_SEED_START, TEST_SEED_START, BenchmarkConfig
+from policystop.benchmark.presets import (CALIBRATION_SEED_START, DYNAMICS_SEED_START,
+                                          TEST_SEED_START, BenchmarkConfig)
 from policystop.benchmark.stages import TaskPaths
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.paper_reference import sampling_verdict, verdict
@@ -125,7 +126,10 @@ def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) ->
                           [CALIBRATION_SEED_START,
                            CALIBRATION_SEED_START + preset.calibration_episodes - 1]
                           if preset.calibration_source == "rollouts" else
-                          f"{preset.calibration_holdout:.0%} of the demonstrations held out")},
+                          f"{preset.calibration_holdout:.0%} of the demonstrations held out"),
+                      "dynamics": ([DYNAMICS_SEED_START,
+                                    DYNAMICS_SEED_START + preset.dynamics_episodes - 1]
+                                   if preset.dynamics_episodes else "none")},
             "versions": versions(), "seconds": round(seconds, 1), "results": results}
 
 
@@ -133,6 +137,7 @@ def summary_markdown(summary: dict) -> str:
     lines = [f"# policystop benchmark ({summary['preset']})", "",
              f"Tasks: {', '.join(summary['tasks'])}; seed {summary['seed']}; test seeds "
              f"{summary['seeds']['test']}; calibration seeds {summary['seeds']['calibration']}; "
+             f"dynamics seeds {summary['seeds'].get('dynamics', 'none')}; "
              f"torch {summary['versions']['torch']}; commit {summary['versions']['git_commit'][:12]}; "
              f"{summary['seconds']:.0f} s.", ""]
     for task, result in summary["results"].items():
