@@ -68,6 +68,16 @@ def pooled_statistics(held: np.ndarray, pool: int) -> tuple[np.ndarray, np.ndarr
     return mean, std
 
 
+def envelope_band(episodes: list[Trajectory], horizon: int, pool: int, min_sigma_share: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(held observations [E, horizon, Do], mean and sigma [horizon, Do]): the band the envelope
+    scores against, sigma floored at `min_sigma_share` of each feature's spread over all steps."""
+    held = held_observations(episodes, horizon)
+    mean, std = pooled_statistics(held, pool)
+    floor = np.maximum(min_sigma_share * held.reshape(-1, held.shape[2]).std(axis=0), 1e-6)
+    return held, mean, np.maximum(std, floor)
+
+
 class EnvelopeDetector(Detector):
     kind = "envelope"
     aggregation = "running_max"
@@ -75,10 +85,7 @@ class EnvelopeDetector(Detector):
 
     def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int) -> EnvelopeScorer:
         cfg: EnvelopeConfig = self.config
-        held = held_observations(train, cfg.horizon)
-        mean, std = pooled_statistics(held, cfg.pool)
-        floor = np.maximum(cfg.min_sigma_share * held.reshape(-1, held.shape[2]).std(axis=0), 1e-6)
-        sigma = np.maximum(std, floor)
+        _, mean, sigma = envelope_band(train, cfg.horizon, cfg.pool, cfg.min_sigma_share)
         scorer = EnvelopeScorer(FeatureScaler.standard(train), torch.as_tensor(mean),
                                 torch.as_tensor(1.0 / sigma))
         self.training_info.update(validation_record(scorer, val, self.aggregation))

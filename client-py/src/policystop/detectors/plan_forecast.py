@@ -42,7 +42,7 @@ from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
                                          planned_chunks, scaled_epochs, seed_everything,
                                          split_train_val)
-from policystop.detectors.envelope import held_observations, pooled_statistics
+from policystop.detectors.envelope import envelope_band
 from policystop.detectors.phase_novelty import step_banks
 from policystop.detectors.time_indexed import TimeIndexedScorer, validation_record
 
@@ -217,12 +217,10 @@ class PlanForecastDetector(Detector):
         model = ForwardEnsemble(members).eval()
         with torch.no_grad():
             error = (model(v_obs, v_plan) - v_y).pow(2).mean(dim=0).sqrt()  # [H, Do], scaled
-        held = held_observations(train, cfg.horizon)
-        mean, std = pooled_statistics(held, cfg.pool)
-        floor = np.maximum(cfg.min_sigma_share * held.reshape(-1, held.shape[2]).std(axis=0), 1e-6)
+        held, mean, sigma = envelope_band(train, cfg.horizon, cfg.pool, cfg.min_sigma_share)
         scale = scaler.obs_scale.numpy().astype(np.float64)
         mean_n = (mean - scaler.obs_offset.numpy()) / scale
-        sigma_n = np.maximum(std, floor) / scale  # [horizon, Do]
+        sigma_n = sigma / scale  # [horizon, Do]
         error_ahead = np.concatenate([np.zeros((1, obs_dim)), error.numpy()])  # [H + 1, Do]
         if not cfg.error_inflation:
             error_ahead[:] = 0.0
