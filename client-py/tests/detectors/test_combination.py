@@ -60,11 +60,12 @@ def exported(trained, components, tmp_path_factory):
     return module, path
 
 
-def stream(module, episode_batch) -> tuple[torch.Tensor, list[list[torch.Tensor]]]:
+def stream(module, episode_batch, plan_steps: int = 0
+           ) -> tuple[torch.Tensor, list[list[torch.Tensor]]]:
     """Streams each episode through `score_step` as the server does (the last W steps, zero rows
     before step 0, the state carried): scores [E, T] and every row's state before each step."""
     window, size = module.stream_spec()
-    obs, act, lengths = pad_episodes(episode_batch, HORIZON)
+    obs, act, lengths = pad_episodes(episode_batch, HORIZON, plan_steps)
     steps = int(lengths.max())
     scores = torch.zeros(len(episode_batch), steps)
     states = [[] for _ in episode_batch]
@@ -210,3 +211,32 @@ def test_alpha_split_holds_on_exchangeable_episodes(tmp_path):
         assert np.mean(rates) <= bound + slack, (np.mean(rates), bound, slack)
     # the union stops more than either part: the split is needed
     assert np.mean(combined) > max(np.mean(alone["a"]), np.mean(alone["b"]))
+
+
+def test_a_plan_reading_component_makes_the_combination_read_the_plan(demos, tmp_path):
+    """plan_forecast OR the envelope: the combination declares the plan, streams it, and hands
+    each component the part of the act rows it reads."""
+    train, val = demos
+    forecast = make_detector("plan_forecast", epochs=2, hidden=16, layers=1, members=1)
+    forecast.fit(train, val, seed=0)
+    envelope = make_detector("envelope")
+    envelope.fit(train, val, seed=0)
+    forecast.export(tmp_path / "forecast")
+    envelope.export(tmp_path / "envelope")
+    path = combine_bundles(tmp_path / "forecast", tmp_path / "envelope", tmp_path / "either")
+    module, manifest = load_bundle(path)
+    assert manifest.plan_steps == forecast.plan_steps
+    probe = episodes(seed=33, n=3)
+    a, b = component_scores(module, probe, HORIZON, manifest.plan_steps)
+    expected_a = score_episodes(forecast.module, probe, "running_max",
+                                plan_steps=forecast.plan_steps)
+    expected_b = score_episodes(envelope.module, probe, "running_max")
+    for got, want in zip(a + b, expected_a + expected_b):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    streamed, _ = stream(module, probe, plan_steps=manifest.plan_steps)
+    obs, act, lengths = pad_episodes(probe, HORIZON, manifest.plan_steps)
+    steps = int(lengths.max())
+    with torch.no_grad():
+        full = module(obs[:, :steps], act[:, :steps], lengths)
+    for i, n in enumerate(lengths.tolist()):
+        np.testing.assert_allclose(streamed[i, :n], full[i, :n], rtol=1e-5, atol=1e-5)
