@@ -17,7 +17,7 @@ from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import false_stop_limit
 from policystop.data import EpisodeStore
 
-KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope and phase-conditioned novelty
+KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, plan forecast
 DETECTORS = PRESETS["smoke"].detectors  # the kinds, then the combination
 COMBINATION = "phase_novelty_or_envelope"
 
