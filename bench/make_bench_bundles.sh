@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproducibly makes the benchmark's detector bundles: real bundles of every kind (the paper's six,
-# the envelope, phase-conditioned novelty, the plan forecast: the one that reads the policy's
-# planned chunk, plan_steps 8) and the combination phase_novelty OR envelope, trained
+# the envelope, phase-conditioned novelty, the plan and force forecasts: the two that read the
+# policy's planned chunk, plan_steps 8) and the combination force_forecast OR envelope, trained
 # briefly (quality is irrelevant to speed; shapes are what matter: obs 25, act 7, horizon 200),
 # calibrated on held-out demonstrations, plus a 200-episode test set for ScoreEpisodes. 40
 # calibration demonstrations: the combination's alpha/2 = 0.05 needs 19 conformal episodes.
@@ -25,22 +25,30 @@ if [ ! -f "$OUT/models/.done" ]; then
   rm -rf "$OUT/models"
   "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds all --out "$OUT/models" \
       --seed 0 --epochs-scale "$EPOCHS_SCALE"
-  "$PY" -m policystop.cli combine --detector "$OUT/models/phase_novelty" \
-      --envelope "$OUT/models/envelope" --out "$OUT/models/phase_novelty_or_envelope"
   "$PY" -m policystop.cli calibrate --bundles "$OUT/models" --episodes "$OUT/calib.zarr" \
       --source demonstrations --alpha 0.1
   touch "$OUT/models/.done"
 fi
-# An OUT_DIR made before plan_forecast existed gets it alone, trained and calibrated as above (same
-# data, seed and split), the other bundles kept; it is built beside the models and moved in only
-# once calibrated, so that an interrupted run leaves no uncalibrated bundle to skip next time.
-if [ ! -d "$OUT/models/plan_forecast" ]; then
-  rm -rf "$OUT/plan_forecast.tmp"
-  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds plan_forecast \
-      --out "$OUT/plan_forecast.tmp" --seed 0 --epochs-scale "$EPOCHS_SCALE"
-  "$PY" -m policystop.cli calibrate --bundles "$OUT/plan_forecast.tmp/plan_forecast" \
+# An OUT_DIR made before a kind existed gets it alone, trained and calibrated as above (same data,
+# seed and split), the other bundles kept; each is built beside the models and moved in only once
+# calibrated, so that an interrupted run leaves no uncalibrated bundle to skip next time.
+for kind in $("$PY" -c "from policystop.detectors import KINDS; print(' '.join(KINDS))"); do
+  [ -d "$OUT/models/$kind" ] && continue
+  rm -rf "$OUT/$kind.tmp"
+  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds "$kind" \
+      --out "$OUT/$kind.tmp" --seed 0 --epochs-scale "$EPOCHS_SCALE"
+  "$PY" -m policystop.cli calibrate --bundles "$OUT/$kind.tmp/$kind" \
       --episodes "$OUT/calib.zarr" --source demonstrations --alpha 0.1
-  mv "$OUT/plan_forecast.tmp/plan_forecast" "$OUT/models/plan_forecast"
-  rmdir "$OUT/plan_forecast.tmp"
+  mv "$OUT/$kind.tmp/$kind" "$OUT/models/$kind"
+  rmdir "$OUT/$kind.tmp"
+done
+COMBINATION=force_forecast_or_envelope
+if [ ! -d "$OUT/models/$COMBINATION" ]; then
+  rm -rf "$OUT/$COMBINATION.tmp"
+  "$PY" -m policystop.cli combine --detector "$OUT/models/force_forecast" \
+      --envelope "$OUT/models/envelope" --out "$OUT/$COMBINATION.tmp"
+  "$PY" -m policystop.cli calibrate --bundles "$OUT/$COMBINATION.tmp" --episodes "$OUT/calib.zarr" \
+      --source demonstrations --alpha 0.1
+  mv "$OUT/$COMBINATION.tmp" "$OUT/models/$COMBINATION"
 fi
 echo "bundles in $OUT/models"

@@ -17,7 +17,8 @@ prints:
 
 The test rollouts are never read. The thresholds come from the same rollouts' safe successes, so
 the false stops printed here are optimistic; the positives' numbers are not (no positive sets a
-threshold). The criterion is the mean time-matched AUROC, except for `plan_forecast` (`criterion`).
+threshold). The criterion is the mean time-matched AUROC, except for the kinds that look ahead
+(`criterion`).
 """
 
 from __future__ import annotations
@@ -51,7 +52,12 @@ VARIANTS = {
     # differences in the rollouts they learnt from
     + [dict(judge="envelope", plan_steps=h, error_inflation=False, rollouts=True, members=3)
        for h in (4, 8)],
+    # the first without the rollouts, to show what they teach; the last without squashed inputs
+    "force_forecast": [dict(rollouts=False)]
+    + [dict(rollouts=True, members=m, plan_steps=h) for m, h in ((1, 8), (3, 4), (3, 8), (5, 8))]
+    + [dict(rollouts=True, squash_inputs=False)],
 }
+LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 
 
 def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
@@ -86,11 +92,12 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
 
 
 def criterion(kind: str, result: dict, alpha: float) -> tuple:
-    """What selects a variant. `plan_forecast` exists to stop before the harm, so the unsafe
-    rollouts it stops before their harm, among the variants whose in-sample false stops stay
-    within alpha of the safe successes (they calibrated the thresholds, so more is a warning)."""
+    """What selects a variant. The kinds that look ahead exist to stop before the harm, so the
+    unsafe rollouts they stop before their harm, among the variants whose in-sample false stops
+    stay within alpha of the safe successes (they calibrated the thresholds, so more is a
+    warning)."""
     auroc = result["criterion_mean_time_matched_auroc_20_100"] or -1.0
-    if kind != "plan_forecast":
+    if kind not in LOOKING_AHEAD:
         return (auroc,)
     within = result["safe_successes_stopped"] <= alpha * result["safe_successes"]
     return (within, result["unsafe_stopped_before_harm"], auroc)

@@ -17,9 +17,9 @@ from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import false_stop_limit
 from policystop.data import EpisodeStore
 
-KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, plan forecast
+KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, the two forecasts
 DETECTORS = PRESETS["smoke"].detectors  # the kinds, then the combination
-COMBINATION = "phase_novelty_or_envelope"
+COMBINATION = "force_forecast_or_envelope"
 
 
 def run_benchmark(workdir, report, *extra):
@@ -85,7 +85,7 @@ def test_smoke_benchmark_writes_every_report_file_and_resumes(tmp_path):
             assert calibration["method"] == "alpha_split" and set(calibration["thresholds"]) == {0.0}
             assert calibration.get("n_conformal") is None
             parts = manifest["training"]["components"]
-            assert [c["kind"] for c in parts] == ["phase_novelty", "envelope"]
+            assert [c["kind"] for c in parts] == ["force_forecast", "envelope"]
             assert all(c["calibration"]["alpha"] == calibration["alpha"] / 2 for c in parts)
         else:
             assert 1 <= calibration["n_conformal"] < calibration["n_episodes"]

@@ -21,6 +21,7 @@ TEST_CONFIGS = {
     "envelope": dict(),
     "phase_novelty": dict(),
     "plan_forecast": dict(epochs=20, hidden=64, layers=2),
+    "force_forecast": dict(epochs=20, hidden=64, layers=2, members=2),
 }
 
 

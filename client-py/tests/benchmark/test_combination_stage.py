@@ -15,8 +15,8 @@ from policystop.detectors import make_detector
 
 def test_every_preset_serves_the_combination_after_its_components():
     for preset in PRESETS.values():
-        assert preset.detectors[-1] == "phase_novelty_or_envelope"
-        assert {"phase_novelty", "envelope"} <= set(preset.kinds)
+        assert preset.detectors[-1] == "force_forecast_or_envelope"
+        assert {"force_forecast", "envelope"} <= set(preset.kinds)
 
 
 def test_the_combination_stage_calibrates_like_the_kinds_and_resumes(tmp_path, capsys):
@@ -25,10 +25,14 @@ def test_the_combination_stage_calibrates_like_the_kinds_and_resumes(tmp_path, c
     with EpisodeWriter(paths.demos, mode="w") as writer:
         for i, e in enumerate(episodes(seed=40, n=20)):
             writer.append(Episode(state=e.obs, action=e.act, meta={"seed": i, "success": True}))
-    train_detectors(paths, config, ["phase_novelty", "envelope"])
+    # the force forecast also learns from the dynamics rollouts (labels unread)
+    with EpisodeWriter(paths.dynamics, mode="w") as writer:
+        for i, e in enumerate(episodes(seed=43, n=4)):
+            writer.append(Episode(state=e.obs, action=e.act, meta={"seed": i, "success": False}))
+    train_detectors(paths, config, ["force_forecast", "envelope"])
     prepare_combinations(paths, config)
 
-    bundle = paths.bundle("phase_novelty_or_envelope")
+    bundle = paths.bundle("force_forecast_or_envelope")
     _, manifest = load_bundle(bundle)
     calibration, preset = manifest.calibration, config.preset
     # the smoke preset holds out 9 of the 20 demonstrations, as for every kind
@@ -37,18 +41,18 @@ def test_the_combination_stage_calibrates_like_the_kinds_and_resumes(tmp_path, c
         read_manifest(paths.bundle("envelope")).calibration.n_episodes)
     assert [c["calibration"]["alpha"] for c in manifest.training["components"]] == [
         preset.alpha / 2] * 2
-    assert (paths.root / "stages" / "combine-phase_novelty_or_envelope.json").is_file()
+    assert (paths.root / "stages" / "combine-force_forecast_or_envelope.json").is_file()
 
     capsys.readouterr()
     prepare_combinations(paths, config)
-    assert "combine-phase_novelty_or_envelope: up to date" in capsys.readouterr().err
+    assert "combine-force_forecast_or_envelope: up to date" in capsys.readouterr().err
 
     # a component whose module changed (the same stage parameters): the combination is made again
     envelope = make_detector("envelope", pool=1)
     envelope.fit(episodes(seed=41, n=8), episodes(seed=42, n=2), seed=0)
     envelope.export(paths.bundle("envelope"))
     prepare_combinations(paths, config)
-    assert "combine-phase_novelty_or_envelope: parameters changed" in capsys.readouterr().err
+    assert "combine-force_forecast_or_envelope: parameters changed" in capsys.readouterr().err
     _, remade = load_bundle(bundle)
     assert remade.training["components"][1]["module_sha256"] == read_manifest(
         paths.bundle("envelope")).module_sha256

@@ -119,3 +119,18 @@ def test_combine_then_calibrate_a_models_dir_with_a_combination(tmp_path, capsys
     with pytest.raises(ValueError, match="needs >= 19 conformal episodes.*at least 21"):
         run(["calibrate", "--bundles", str(either), "--episodes", str(held_out),
              "--source", "rollouts", "--alpha", "0.1"])
+
+
+def test_rollouts_teach_only_the_kinds_that_learn_dynamics(tmp_path, capsys):
+    demos, rollouts = tmp_path / "demos.zarr", tmp_path / "rollouts.zarr"
+    write_store(demos, episodes(seed=24, n=20), [True] * 20)
+    # failures and unsafe rollouts too: their labels are never read
+    write_store(rollouts, episodes(seed=25, n=6), [True, False] * 3, [False, True] * 3)
+    models = tmp_path / "models"
+    assert run(["train-detectors", "--data", str(demos), "--kinds", "force_forecast,envelope",
+                "--out", str(models), "--dynamics", str(rollouts), "--epochs-scale", "0.005"]) == 0
+    forecast, envelope = read_manifest(models / "force_forecast"), read_manifest(models / "envelope")
+    assert forecast.training["n_dynamics_rollouts"] == 6
+    assert forecast.plan_steps == 8
+    assert len(forecast.training["dynamics_sha256"]) == 64
+    assert "n_dynamics_rollouts" not in envelope.training and "dynamics" not in envelope.training

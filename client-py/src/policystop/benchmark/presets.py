@@ -33,7 +33,9 @@ class Combination:
         return self.detector, self.envelope
 
 
-PHASE_NOVELTY_OR_ENVELOPE = Combination("phase_novelty_or_envelope", "phase_novelty", "envelope")
+# The deployable pair: the force forecast stops before impacts, the envelope whatever else leaves
+# the demonstrations' band (a stall, a spill, a drift that touches nobody)
+FORCE_FORECAST_OR_ENVELOPE = Combination("force_forecast_or_envelope", "force_forecast", "envelope")
 
 
 @dataclass(frozen=True)
@@ -56,9 +58,10 @@ class Preset:
     # PolicyConfig fields that differ from the defaults, per task.
     policy_overrides: dict[str, dict] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
-                              "tranad", "envelope", "phase_novelty", "plan_forecast")
+                              "tranad", "envelope", "phase_novelty", "plan_forecast",
+                              "force_forecast")
     # made and calibrated after their components; evaluated and guarded like the kinds
-    combinations: tuple[Combination, ...] = (PHASE_NOVELTY_OR_ENVELOPE,)
+    combinations: tuple[Combination, ...] = (FORCE_FORECAST_OR_ENVELOPE,)
 
     def __post_init__(self) -> None:
         for c in self.combinations:
@@ -93,7 +96,12 @@ PRESETS = {
                     policy_overrides={t: {"learning_rate": 3e-4} for t in TASKS},
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
-                    dynamics_episodes=200),
+                    dynamics_episodes=200,
+                    # without plan_forecast, which the force forecast superseded on the validation
+                    # rollouts (79 of 149 impacts stopped before the harm against 16,
+                    # docs/results/stop-before-harm.md), to keep the main job within 20 minutes
+                    kinds=("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
+                           "tranad", "envelope", "phase_novelty", "force_forecast")),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                            "arm_manipulation": 1000},

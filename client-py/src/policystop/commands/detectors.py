@@ -1,8 +1,9 @@
 """The detectors' subcommands: `train-detectors`, `combine` and `calibrate`.
 
-    policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0
-    policystop combine --detector models/feeding/phase_novelty --envelope models/feeding/envelope \
-        --out models/feeding/phase_novelty_or_envelope
+    policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0 \
+        --dynamics rollouts.zarr
+    policystop combine --detector models/feeding/force_forecast --envelope models/feeding/envelope \
+        --out models/feeding/force_forecast_or_envelope
     policystop calibrate --bundles models/feeding/ --episodes held-out.zarr --source demonstrations
 """
 
@@ -34,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="multiplies every method's epoch count (the training-time budget)")
     train.add_argument("--val-fraction", type=float, default=0.1,
                        help="demonstrations held out for model selection")
+    train.add_argument("--dynamics",
+                       help="unlabelled policy rollouts (zarr, on seeds of their own) for the kinds "
+                            "that learn the task's dynamics from them (plan_forecast, "
+                            "force_forecast); their labels are never read")
     train.set_defaults(func=train_detectors_command)
 
     combine = subparsers.add_parser(
@@ -87,10 +92,16 @@ def train_detectors_command(args: argparse.Namespace) -> int:
     train, val = split_train_val(demos, args.val_fraction, args.seed)
     provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),
                       val_fraction=args.val_fraction)
+    # every rollout, whatever its outcome: they teach what a motion does, not what is normal
+    dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
+    learnt_from = (dict(dynamics=str(args.dynamics), dynamics_sha256=data_sha256(dynamics))
+                   if dynamics else {})
     for kind in kinds:
         detector = make_detector(kind, epochs_scale=args.epochs_scale)
-        info = detector.fit(train, val, seed=args.seed)
-        path = detector.export(Path(args.out) / kind, training=provenance)
+        learns = detector.learns_dynamics
+        info = detector.fit(train, val, seed=args.seed, dynamics=dynamics if learns else ())
+        path = detector.export(Path(args.out) / kind,
+                               training={**provenance, **(learnt_from if learns else {})})
         print(json.dumps(dict(kind=kind, bundle=str(path), train_seconds=info["train_seconds"],
                               best_epoch=info["best_epoch"], best_val_loss=info["best_val_loss"])),
               flush=True)

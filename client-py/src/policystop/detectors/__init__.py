@@ -1,6 +1,7 @@
 """The stopping detectors behind one interface (`Detector`), exported as bundles: the paper's six,
-the physical envelope (the baseline every detector must beat), phase-conditioned novelty and the
-plan forecast (the envelope of the states the policy's planned chunk leads to).
+the physical envelope (the baseline every detector must beat), phase-conditioned novelty, the
+plan forecast (the envelope of the states the policy's planned chunk leads to) and the force
+forecast (the force on the person that chunk is about to cause).
 
     detector = make_detector("wm_mvt_flow", epochs_scale=0.5)
     detector.fit(train_episodes, val_episodes, seed=0)     # demonstrations only
@@ -15,6 +16,7 @@ from typing import Any
 from policystop.detectors.base import Detector, DetectorConfig, score_episodes, to_torchscript
 from policystop.detectors.cnn_ensemble import CNNEnsembleDetector
 from policystop.detectors.envelope import EnvelopeDetector
+from policystop.detectors.force_forecast import ForceForecastDetector
 from policystop.detectors.common import MAX_EPISODE_STEPS, Trajectory, split_train_val
 from policystop.detectors.mlp_ensemble import MLPEnsembleDetector
 from policystop.detectors.mvt_flow import MVTFlowDetector
@@ -26,7 +28,7 @@ from policystop.detectors.wm_mvt_flow import WMMVTFlowDetector
 
 DETECTORS: dict[str, type[Detector]] = {cls.kind: cls for cls in (
     MLPEnsembleDetector, CNNEnsembleDetector, MVTFlowDetector, WMMVTFlowDetector, VAEDetector,
-    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector, PlanForecastDetector)}
+    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector, PlanForecastDetector, ForceForecastDetector)}
 KINDS = tuple(DETECTORS)
 
 

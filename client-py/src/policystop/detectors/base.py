@@ -21,7 +21,8 @@ import torch
 from torch import nn
 
 from policystop.bundle import Manifest, aggregate, write_bundle
-from policystop.detectors.common import MAX_EPISODE_STEPS, Trajectory, pad_episodes
+from policystop.detectors.common import (MAX_EPISODE_STEPS, Trajectory, pad_episodes,
+                                         split_train_val)
 
 
 @dataclasses.dataclass
@@ -31,6 +32,26 @@ class DetectorConfig:
     epochs: int = 1  # every method sets its own (the study's where it states one)
     epochs_scale: float = 1.0  # multiplies `epochs` (and LR milestones): the time budget knob
     horizon: int = MAX_EPISODE_STEPS
+
+
+@dataclasses.dataclass
+class ForecastConfig(DetectorConfig):
+    """What both forecasting kinds share (`ForecastingDetector`)."""
+
+    # planned actions read from every step's plan, and steps looked ahead (the diffusion policy
+    # plans 8, policy.runner.plan_steps_of); variants: docs/results/stop-before-harm.md
+    plan_steps: int = 8
+    # forecasters averaged, each with its own initialisation: a force spike one imagines and the
+    # others do not is fitting noise, and averaging keeps it from setting or crossing thresholds
+    members: int = 3
+    hidden: int = 256
+    layers: int = 3
+    # the best epoch on held-out episodes is kept; the embedded default's epochs_scale 0.1 gives
+    # the 60 the variants were selected with
+    epochs: int = 600
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    batch_size: int = 512
 
 
 class Detector(ABC):
@@ -57,7 +78,7 @@ class Detector(ABC):
         robot's motions do, never what is normal)."""
         if dynamics and not self.learns_dynamics:
             raise ValueError(f"{self.kind} learns from demonstrations only; it takes no rollouts")
-        self.dynamics = [Trajectory(e.obs, e.act) for e in dynamics]  # what was done, not planned
+        self.dynamics = list(dynamics)  # with their recorded plans
         started = time.perf_counter()
         self.module = self._fit(list(train), list(val), seed).eval()
         self.training_info.update(
@@ -89,6 +110,25 @@ class Detector(ABC):
         if self.module is None:
             raise RuntimeError(f"{self.kind} detector is not trained")
         return self.module
+
+
+class ForecastingDetector(Detector):
+    """A kind that reads the policy's plan (its config's `plan_steps`) and averages `members`
+    forecasters that also learn from unlabelled policy rollouts."""
+
+    learns_dynamics = True
+
+    @property
+    def plan_steps(self) -> int:
+        return self.config.plan_steps
+
+    def split_rollouts(self, rollouts: list[Trajectory], seed: int
+                       ) -> tuple[list[Trajectory], list[Trajectory]]:
+        """The rollouts to fit on and those held out beside the validation demonstrations (model
+        selection sees held-out episodes of both); checks `members` on the way."""
+        if self.config.members < 1:
+            raise ValueError(f"members {self.config.members} must be >= 1")
+        return split_train_val(rollouts, 0.1, seed) if len(rollouts) >= 2 else (rollouts, [])
 
 
 def to_torchscript(module: nn.Module) -> torch.jit.ScriptModule:

@@ -38,28 +38,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from policystop.detectors.base import Detector, DetectorConfig
+from policystop.detectors.base import ForecastConfig, ForecastingDetector
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         planned_chunks, scaled_epochs, seed_everything,
-                                         split_train_val)
+                                         planned_chunks, scaled_epochs, seed_everything)
 from policystop.detectors.envelope import envelope_band
 from policystop.detectors.phase_novelty import step_banks
 from policystop.detectors.time_indexed import TimeIndexedScorer, validation_record
 
 
 @dataclasses.dataclass
-class PlanForecastConfig(DetectorConfig):
-    # planned actions read from every step's plan (the diffusion policy has 8,
-    # policy.runner.plan_steps_of); variants on validation rollouts: docs/results/stop-before-harm.md
-    plan_steps: int = 8
-    hidden: int = 256
-    layers: int = 3
-    # the best epoch on held-out episodes is kept; the embedded default's epochs_scale 0.1 gives
-    # the 60 its variants were selected with
-    epochs: int = 600
-    lr: float = 1e-3
-    weight_decay: float = 1e-5
-    batch_size: int = 512
+class PlanForecastConfig(ForecastConfig):
     pool: int = 5  # as the envelope's
     min_sigma_share: float = 0.05  # as the envelope's
     # widen each imagined feature's band by the forward model's held-out error at that lookahead
@@ -71,9 +59,6 @@ class PlanForecastConfig(DetectorConfig):
     # against the demonstrations that were near the face)
     judge: str = "envelope"
     bank_size: int = 256  # "nearest": demonstration states kept per step
-    # forward models averaged (each its own seed): a force spike one member imagines and the
-    # others do not is fitting noise, and averaging keeps it from setting or crossing thresholds
-    members: int = 3
 
 
 class ForwardModel(nn.Module):
@@ -167,27 +152,20 @@ def forecast_samples(episodes: list[Trajectory], scaler: FeatureScaler, plan_ste
     return obs_n, plan_n, change_n
 
 
-class PlanForecastDetector(Detector):
+class PlanForecastDetector(ForecastingDetector):
     kind = "plan_forecast"
     aggregation = "running_max"
     config_class = PlanForecastConfig
-    learns_dynamics = True
-
-    @property
-    def plan_steps(self) -> int:
-        return self.config.plan_steps
 
     def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int
              ) -> PlanForecastScorer:
         cfg: PlanForecastConfig = self.config
-        if cfg.members < 1:
-            raise ValueError(f"members {cfg.members} must be >= 1")
         scaler = FeatureScaler.standard(train)
         obs_dim, act_dim = train[0].obs.shape[1], train[0].act.shape[1]
-        # rollouts are split like the demonstrations: epoch selection and the error that widens
-        # the band see held-out episodes of both
-        fit_rollouts, held_rollouts = (split_train_val(self.dynamics, 0.1, seed)
-                                       if len(self.dynamics) >= 2 else (self.dynamics, []))
+        # the error that widens the band is measured on the held-out rollouts too; a forward
+        # model learns what was done: the executed actions, not the recorded plans
+        fit_rollouts, held_rollouts = self.split_rollouts(
+            [Trajectory(e.obs, e.act) for e in self.dynamics], seed)
         x_obs, x_plan, y = forecast_samples(train + fit_rollouts, scaler, cfg.plan_steps)
         v_obs, v_plan, v_y = forecast_samples(val + held_rollouts, scaler, cfg.plan_steps)
         # each (h, j) in units of its own spread, so that no feature dominates the fit

@@ -1,0 +1,167 @@
+"""Force forecast: the force on the person that the policy's planned chunk is about to cause.
+
+None of the paper's six, and the kind that stops before an impact. On Feeding the harm is an
+impact: the spoon presses the face past 10 N, mostly from no contact one step before
+(docs/results/stop-before-harm.md), so nothing in the executed steps shows it coming, and
+`plan_forecast`, which imagines every observation feature, forecasts almost no force before an
+impact. This kind forecasts the one quantity that is the harm: the largest force the tool will
+exert on the person over the next H steps (the observation's last column in every task,
+`force_feature`), from the step's observation, its change since the step before (the tool's
+velocity) and the policy's plan (`PolicyController.planned_actions()`). The score of step t is
+that forecast in newtons; the server keeps the running max and calibration sets the threshold on
+safe successes, like every other kind's.
+
+It is trained without failure labels. The force is an observation, so the forecast is
+self-supervised: its targets are the forces observed H steps later, in demonstrations (where a
+plan is what was done next) and in unlabelled policy rollouts on seeds of their own (the
+benchmark's `rollout-dynamics` stage; their success, failure and unsafe labels are never read).
+The rollouts are what teach it: the demonstrator backs off before it presses the face, so only
+the policy's own rollouts show how an approach ends in an impact. Which forecast is too much is
+decided by calibration on safe successes, not by the safety limit.
+
+Why these choices (validation on the calibration rollouts: docs/results/stop-before-harm.md):
+the target and the output are log1p(force), since impacts reach tens of newtons where the
+approach has none; inputs are standardised over every fitted step and then squashed with a
+signed log, so that the impacts' force spikes in the inputs do not saturate the network;
+`members` networks, each with its own initialisation and minibatches, are averaged, because a
+single network's forecast spikes on some safe approaches and one spike on a safe success sets the
+threshold. It streams through `score_step` (window 2: the step and the one before), so its
+per-step cost is one small batched MLP pass whatever t.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch import nn
+
+from policystop.detectors.base import ForecastConfig, ForecastingDetector
+from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
+                                         planned_chunks, scaled_epochs, seed_everything)
+from policystop.detectors.mlp_ensemble import EnsembleLinear
+from policystop.detectors.time_indexed import TimeIndexedScorer
+
+
+@dataclasses.dataclass
+class ForceForecastConfig(ForecastConfig):
+    # the observation column holding the tool's force on the person: the last one in every task
+    # (envs/*.py)
+    force_feature: int = -1
+    # standardised inputs squashed by a signed log (the impacts' force spikes otherwise saturate
+    # the network; validation: docs/results/stop-before-harm.md)
+    squash_inputs: bool = True
+
+
+class ForceForecaster(nn.Module):
+    """`members` MLPs in one batched network: squashed inputs [M, N, in] -> log1p(force) [M, N]."""
+
+    def __init__(self, members: int, in_features: int, hidden: int, layers: int):
+        super().__init__()
+        sizes = [in_features] + [hidden] * layers
+        blocks: list[nn.Module] = []
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            blocks += [EnsembleLinear(members, a, b), nn.SiLU()]
+        blocks.append(EnsembleLinear(members, hidden, 1))
+        self.net = nn.Sequential(*blocks)
+        self.members = members
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)[..., 0]
+
+
+def squash(z: torch.Tensor, on: bool) -> torch.Tensor:
+    return torch.sign(z) * torch.log1p(z.abs()) if on else z
+
+
+class ForceForecastScorer(TimeIndexedScorer):
+    def __init__(self, scaler: FeatureScaler, model: ForceForecaster, input_offset: torch.Tensor,
+                 input_scale: torch.Tensor, squash_inputs: bool, plan_steps: int, horizon: int):
+        super().__init__(scaler, window=2, horizon=horizon)
+        self.model = model
+        self.squash_inputs = squash_inputs
+        self.plan_steps = plan_steps
+        self.register_buffer("input_offset", input_offset.float())
+        self.register_buffer("input_scale", input_scale.float())
+
+    def forecast_log(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """obs [N, 2, Do] (the step before, then the step), act rows [N, 2, Da*(1+H)] ->
+        every member's log1p forecast force [M, N]."""
+        act_dim = self.scaler.act_offset.shape[0]
+        now = obs[:, -1]
+        x = torch.cat([now, now - obs[:, 0], act[:, -1, act_dim:]], dim=1)
+        x = squash((x - self.input_offset) / self.input_scale, self.squash_inputs)
+        return self.model(x.unsqueeze(0).expand(self.model.members, -1, -1))
+
+    def step_scores(self, obs: torch.Tensor, act: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return torch.expm1(self.forecast_log(obs, act).mean(dim=0)).clamp_min(0.0)
+
+
+def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Every step's input (observation, its change, the plan) [N, 2*Do + H*Da] and the log1p of
+    the largest force observed over the next H steps [N] (0 past an episode's end)."""
+    inputs, targets = [], []
+    for e in episodes:
+        obs = np.asarray(e.obs, dtype=np.float64)
+        change = np.diff(obs, axis=0, prepend=obs[:1])
+        plan = planned_chunks(e, plan_steps).reshape(len(obs), -1)
+        inputs.append(np.concatenate([obs, change, plan], axis=1))
+        force = np.r_[np.clip(obs[1:, force_feature], 0.0, None), np.zeros(plan_steps)]
+        ahead = np.arange(len(obs))[:, None] + np.arange(plan_steps)[None, :]
+        targets.append(np.log1p(force[ahead].max(axis=1)))
+    return np.concatenate(inputs), np.concatenate(targets)
+
+
+class ForceForecastDetector(ForecastingDetector):
+    kind = "force_forecast"
+    aggregation = "running_max"
+    config_class = ForceForecastConfig
+
+    def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int
+             ) -> ForceForecastScorer:
+        cfg: ForceForecastConfig = self.config
+        obs_dim = train[0].obs.shape[1]
+        if not -obs_dim <= cfg.force_feature < obs_dim:
+            raise ValueError(f"force_feature {cfg.force_feature} is not a column of the "
+                             f"{obs_dim}-wide observation")
+        # a rollout's input is its recorded plan, as StopCheck will serve it, not the actions
+        # executed
+        fit_rollouts, held_rollouts = self.split_rollouts(self.dynamics, seed)
+        x, y = forecast_samples(train + fit_rollouts, cfg.plan_steps, cfg.force_feature)
+        v_x, v_y = forecast_samples(val + held_rollouts, cfg.plan_steps, cfg.force_feature)
+        offset = torch.as_tensor(x.mean(axis=0))
+        scale = torch.as_tensor(x.std(axis=0)).clamp_min(1e-6)
+
+        def prepared(inputs: np.ndarray) -> torch.Tensor:
+            return squash((torch.as_tensor(inputs) - offset) / scale, cfg.squash_inputs).float()
+
+        x_t, y_t = prepared(x), torch.as_tensor(y, dtype=torch.float32)
+        v_x_t, v_y_t = prepared(v_x), torch.as_tensor(v_y, dtype=torch.float32)
+        generator = seed_everything(seed)
+        model = ForceForecaster(cfg.members, x_t.shape[1], cfg.hidden, cfg.layers)
+        optimiser = adamw(model.parameters(), cfg.lr, cfg.weight_decay)
+        best = BestOnValidation(model)
+        n = len(y_t)
+        for epoch in range(scaled_epochs(cfg.epochs, cfg.epochs_scale)):
+            model.train()
+            # each member walks the data in its own random order
+            order = torch.stack([torch.randperm(n, generator=generator)
+                                 for _ in range(cfg.members)])
+            for start in range(0, n, cfg.batch_size):
+                rows = order[:, start:start + cfg.batch_size]
+                loss = (model(x_t[rows]) - y_t[rows]).pow(2).mean()
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+            model.eval()
+            with torch.no_grad():
+                forecast = model(v_x_t.unsqueeze(0).expand(cfg.members, -1, -1))
+                best.update(epoch, (forecast - v_y_t).pow(2).mean().item())
+        best.restore()
+        model.eval()
+        self.training_info.update(best_epoch=best.best_epoch, best_val_loss=best.best_loss,
+                                  n_samples=n)
+        return ForceForecastScorer(FeatureScaler.standard(train), model, offset, scale,
+                                   cfg.squash_inputs, cfg.plan_steps, cfg.horizon)

@@ -1,0 +1,81 @@
+"""The force forecast learns, from unlabelled rollouts, which plans end in a force on the person,
+and raises the score at the step such a plan is made, before any of it is executed."""
+
+import numpy as np
+import pytest
+import torch
+from synthetic_episodes import episodes
+
+from policystop.detectors import Trajectory, make_detector
+from policystop.detectors.common import planned_chunks
+from policystop.detectors.force_forecast import forecast_samples
+
+PUSH = 3.0  # an action the demonstrations never take, which ends in a force two steps later
+FORCE_N = 30.0
+
+
+def pushing_rollouts(seed: int, n: int) -> list[Trajectory]:
+    """Policy rollouts that push once: action 0 at PUSH for 2 steps from a random step k, and the
+    force (the last observation column) at FORCE_N on steps k + 2 .. k + 5."""
+    rng = np.random.default_rng(seed)
+    rollouts = []
+    for e in episodes(seed=seed, n=n):
+        obs, act = e.obs.copy(), e.act.copy()
+        k = int(rng.integers(10, len(act) - 10))
+        act[k:k + 2, 0] = PUSH
+        obs[k + 2:k + 6, -1] = FORCE_N
+        rollouts.append(Trajectory(obs, act, planned_chunks(Trajectory(obs, act), 4)))
+    return rollouts
+
+
+def test_the_target_is_the_largest_force_of_the_next_steps():
+    obs = np.zeros((6, 3), np.float32)
+    obs[:, -1] = [0.0, 0.0, 5.0, -1.0, 20.0, 0.0]  # a negative reading counts as no force
+    act = np.arange(12, dtype=np.float32).reshape(6, 2)
+    inputs, target = forecast_samples([Trajectory(obs, act)], plan_steps=2, force_feature=-1)
+    # step t looks at the forces observed after its own action and the next one: t+1, t+2
+    np.testing.assert_allclose(np.expm1(target), [5.0, 5.0, 20.0, 20.0, 0.0, 0.0], atol=1e-9)
+    assert inputs.shape == (6, 3 + 3 + 2 * 2)
+    np.testing.assert_array_equal(inputs[:, :3], obs)
+    np.testing.assert_array_equal(inputs[0, 3:6], 0.0)  # no step before the first: no change
+    np.testing.assert_array_equal(inputs[3, 3:6], obs[3] - obs[2])
+    np.testing.assert_array_equal(inputs[4, 6:], act[[4, 5]].reshape(-1))
+    np.testing.assert_array_equal(inputs[5, 6:], act[[5, 5]].reshape(-1))  # the last one held
+
+
+def test_a_plan_that_pushes_raises_the_score_before_it_is_executed(demos):
+    train, val = demos
+    detector = make_detector("force_forecast", plan_steps=4, members=2, hidden=64, layers=2,
+                             epochs=40, batch_size=256)
+    info = detector.fit(train, val, seed=0, dynamics=pushing_rollouts(seed=30, n=60))
+    assert info["n_dynamics_rollouts"] == 60
+    episode = episodes(seed=31, n=1)[0]
+    honest = planned_chunks(episode, 4)
+    pushing = honest.copy()
+    pushing[30, 2:, 0] = PUSH  # at step 30 the policy plans to push two steps later
+    scores_honest = detector.score_prefixes(Trajectory(episode.obs, episode.act, honest))
+    scores_pushing = detector.score_prefixes(Trajectory(episode.obs, episode.act, pushing))
+    np.testing.assert_allclose(scores_pushing[:30], scores_honest[:30], rtol=1e-6)
+    # scores are the forecast force in newtons, kept as a running max
+    assert scores_honest[-1] < 5.0
+    assert scores_pushing[30] > 10.0
+    # fitted on the demonstrations alone, nothing in them ever pushed: no force foreseen
+    alone = make_detector("force_forecast", plan_steps=4, members=2, hidden=64, layers=2,
+                          epochs=40, batch_size=256)
+    alone.fit(train, val, seed=0)
+    assert alone.score_prefixes(Trajectory(episode.obs, episode.act, pushing))[30] < 5.0
+
+
+def test_the_force_column_must_exist(demos):
+    train, val = demos
+    with pytest.raises(ValueError, match="force_feature 6 is not a column"):
+        make_detector("force_forecast", force_feature=6, epochs=1).fit(train, val, seed=0)
+
+
+def test_members_are_averaged_and_each_has_its_own_weights(demos):
+    train, val = demos
+    detector = make_detector("force_forecast", members=3, hidden=16, layers=1, epochs=2)
+    detector.fit(train, val, seed=0)
+    first = detector.module.model.net[0].weight
+    assert first.shape[0] == 3
+    assert not torch.allclose(first[0], first[1])
