@@ -274,6 +274,14 @@ class BestOnValidation:
         self.model.load_state_dict(self.best_state)
 
 
+def member_batches(n: int, members: int, batch_size: int, generator: torch.Generator):
+    """One epoch of minibatch rows [members, <= batch_size] over n samples for a batched ensemble:
+    each member walks the data in its own random order."""
+    order = torch.stack([torch.randperm(n, generator=generator) for _ in range(members)])
+    for start in range(0, n, batch_size):
+        yield order[:, start:start + batch_size]
+
+
 def adamw(parameters, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW, so the weight decay is really applied (the original declared it and never did);
     the fused kernel costs a third less per step than the default on a small CPU model."""

@@ -39,7 +39,8 @@ from torch import nn
 
 from policystop.detectors.base import ForecastConfig, ForecastingDetector
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         planned_chunks, scaled_epochs, seed_everything)
+                                         member_batches, planned_chunks, scaled_epochs,
+                                         seed_everything)
 from policystop.detectors.mlp_ensemble import EnsembleLinear
 from policystop.detectors.time_indexed import TimeIndexedScorer
 
@@ -146,11 +147,7 @@ class ForceForecastDetector(ForecastingDetector):
         n = len(y_t)
         for epoch in range(scaled_epochs(cfg.epochs, cfg.epochs_scale)):
             model.train()
-            # each member walks the data in its own random order
-            order = torch.stack([torch.randperm(n, generator=generator)
-                                 for _ in range(cfg.members)])
-            for start in range(0, n, cfg.batch_size):
-                rows = order[:, start:start + cfg.batch_size]
+            for rows in member_batches(n, cfg.members, cfg.batch_size, generator):
                 loss = (model(x_t[rows]) - y_t[rows]).pow(2).mean()
                 optimiser.zero_grad()
                 loss.backward()

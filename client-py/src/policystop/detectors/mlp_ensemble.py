@@ -17,8 +17,8 @@ from torch import nn
 
 from policystop.detectors.base import Detector, DetectorConfig
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         gaussian_nll, member_std, scaled_epochs, seed_everything,
-                                         soft_bound)
+                                         gaussian_nll, member_batches, member_std, scaled_epochs,
+                                         seed_everything, soft_bound)
 
 
 @dataclasses.dataclass
@@ -131,11 +131,7 @@ class MLPEnsembleDetector(Detector):
         n = len(x_train)
         for epoch in range(scaled_epochs(cfg.epochs, cfg.epochs_scale)):
             ensemble.train()
-            # each member walks the data in its own random order
-            order = torch.stack([torch.randperm(n, generator=generator)
-                                 for _ in range(cfg.members)])
-            for start in range(0, n, cfg.batch_size):
-                rows = order[:, start:start + cfg.batch_size]
+            for rows in member_batches(n, cfg.members, cfg.batch_size, generator):
                 mean, log_var = ensemble(x_train[rows])
                 loss = gaussian_nll(mean, log_var, y_train[rows]).mean()
                 optimizer.zero_grad()
