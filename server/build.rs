@@ -1,5 +1,6 @@
 //! Compiles proto/ with protox (pure Rust, no protoc binary needed) and embeds an rpath to the
-//! libtorch that torch-sys linked, so the binary runs without LD_LIBRARY_PATH.
+//! libtorch that torch-sys linked, so the binary runs without LD_LIBRARY_PATH; with the `cuda`
+//! feature, keeps libtorch_cuda linked.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -36,8 +37,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     // $ORIGIN/../lib is where the container image puts the libtorch libraries.
     println!("cargo:rustc-link-arg=-Wl,-rpath,$ORIGIN/../lib");
-    if let Some(dir) = torch_lib {
+    if let Some(dir) = &torch_lib {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
+    }
+    // The `cuda` feature: torch-sys names libtorch_cuda on the link line, but the linker's
+    // --as-needed drops it (nothing calls into it directly), and without it loaded libtorch sees
+    // no CUDA device. Off by default: it pulls the CUDA libraries (gigabytes) into every image.
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_some() {
+        let found = torch_lib.as_ref().is_some_and(|dir| dir.join("libtorch_cuda.so").exists());
+        if !found {
+            return Err(format!("the cuda feature needs a libtorch with libtorch_cuda.so; found none in {torch_lib:?}").into());
+        }
+        println!("cargo:rustc-link-arg=-Wl,--no-as-needed,-ltorch_cuda,--as-needed");
     }
     Ok(())
 }

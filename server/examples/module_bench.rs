@@ -21,7 +21,7 @@ fn main() -> anyhow::Result<()> {
     let window: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(0);
     tch::set_num_threads(1);
     let _g = tch::no_grad_guard();
-    let d = load_bundle("b", &dir)?;
+    let d = load_bundle("b", &dir, policystop_server::device::ComputeDevice::Cpu)?;
     // act rows as the module reads them: the action, then its plan where the bundle declares one
     let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_width(), d.manifest.max_horizon);
     let mut samples = Vec::new();

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
+use crate::device::ComputeDevice;
 use crate::error::BundleError;
 use crate::scoring::{self, ScoringModule};
 
@@ -187,7 +188,7 @@ pub enum LoadOutcome {
 
 /// Loads every bundle directory under `models_dir`, in name order. A bad bundle is refused with
 /// its reason and never stops the others from loading.
-pub fn load_models_dir(models_dir: &Path) -> Result<Vec<LoadOutcome>, BundleError> {
+pub fn load_models_dir(models_dir: &Path, device: ComputeDevice) -> Result<Vec<LoadOutcome>, BundleError> {
     let entries = std::fs::read_dir(models_dir)
         .map_err(|source| BundleError::Io { path: models_dir.to_owned(), source })?;
     let mut dirs: Vec<PathBuf> = entries
@@ -203,7 +204,7 @@ pub fn load_models_dir(models_dir: &Path) -> Result<Vec<LoadOutcome>, BundleErro
         .into_iter()
         .map(|path| {
             let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
-            match confine(&path, &root).and_then(|real| load_bundle(&name, &real)) {
+            match confine(&path, &root).and_then(|real| load_bundle(&name, &real, device)) {
                 Ok(detector) => LoadOutcome::Loaded(Arc::new(detector)),
                 Err(error) => LoadOutcome::Refused { name, path, error },
             }
@@ -227,9 +228,9 @@ fn is_hidden(path: &Path) -> bool {
     path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'))
 }
 
-/// Reads, verifies and warms up one bundle. The module is loaded from the very bytes that were
-/// hashed, so the file cannot change between check and load.
-pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
+/// Reads, verifies and warms up one bundle on `device`. The module is loaded from the very bytes
+/// that were hashed, so the file cannot change between check and load.
+pub fn load_bundle(name: &str, dir: &Path, device: ComputeDevice) -> Result<Detector, BundleError> {
     let manifest_path = dir.join(MANIFEST_FILE);
     let text = std::fs::read_to_string(&manifest_path)
         .map_err(|source| BundleError::Io { path: manifest_path.clone(), source })?;
@@ -246,9 +247,13 @@ pub fn load_bundle(name: &str, dir: &Path) -> Result<Detector, BundleError> {
     if !actual.eq_ignore_ascii_case(&manifest.module_sha256) {
         return Err(BundleError::HashMismatch { expected: manifest.module_sha256.clone(), actual });
     }
-    let module = tch::CModule::load_data(&mut Cursor::new(bytes)).map_err(BundleError::Load)?;
-    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width());
-    scoring::warm_up(&module, manifest.max_horizon)?;
+    let module = tch::CModule::load_data_on_device(&mut Cursor::new(bytes), device.torch()).map_err(BundleError::Load)?;
+    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width()).on_device(device.torch());
+    // A module whose ops or constants cannot run on the device fails here, with libtorch's reason.
+    scoring::warm_up(&module, manifest.max_horizon).map_err(|source| match device {
+        ComputeDevice::Cpu => BundleError::WarmUp(source),
+        ComputeDevice::Cuda(_) => BundleError::WarmUpOnDevice { device, source },
+    })?;
     Ok(Detector { name: name.to_owned(), manifest, module: Arc::new(module) })
 }
 
@@ -357,7 +362,7 @@ mod tests {
         std::fs::write(outside.path().join("secret"), b"not yours").unwrap();
         std::os::unix::fs::symlink(outside.path().join("secret"), bundle.join("module.pt")).unwrap();
 
-        let outcomes = load_models_dir(models.path()).unwrap();
+        let outcomes = load_models_dir(models.path(), ComputeDevice::Cpu).unwrap();
         let refused: Vec<_> = outcomes
             .iter()
             .map(|o| match o {

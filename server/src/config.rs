@@ -7,6 +7,8 @@ use std::time::Duration;
 use clap::Parser;
 use serde::Deserialize;
 
+use crate::device::ComputeDevice;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum LogFormat {
@@ -49,11 +51,20 @@ pub struct InferenceConfig {
     pub batch_wait_us: u64,
     /// libtorch's profiling graph executor (re-specialises for every new prefix length).
     pub jit_profiling: bool,
+    /// Where the modules run: `cpu`, `cuda` or `cuda:N`.
+    pub device: ComputeDevice,
 }
 
 impl Default for InferenceConfig {
     fn default() -> Self {
-        InferenceConfig { workers: 2, intra_op_threads: 1, max_batch: 16, batch_wait_us: 0, jit_profiling: false }
+        InferenceConfig {
+            workers: 2,
+            intra_op_threads: 1,
+            max_batch: 16,
+            batch_wait_us: 0,
+            jit_profiling: false,
+            device: ComputeDevice::Cpu,
+        }
     }
 }
 
@@ -145,6 +156,10 @@ pub struct Config {
     pub listen: SocketAddr,
     /// `off` disables the metrics endpoint.
     pub metrics_listen: String,
+    /// Names this replica in the `policystop-replica` response header of every StopCheck and
+    /// ScoreEpisodes call, so that a robot behind a balancer (and its logs) knows which replica
+    /// served a stream; `None` uses the host name (a container's or pod's name).
+    pub replica_id: Option<String>,
     pub max_message_bytes: usize,
     pub log_format: LogFormat,
     pub shutdown_grace_ms: u64,
@@ -161,6 +176,7 @@ impl Default for Config {
             models_dir: PathBuf::from("models"),
             listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
             metrics_listen: "127.0.0.1:9464".into(),
+            replica_id: None,
             max_message_bytes: 16 * 1024 * 1024,
             log_format: LogFormat::Text,
             shutdown_grace_ms: 5_000,
@@ -187,6 +203,8 @@ pub enum ConfigError {
     TlsIncomplete(&'static str),
     #[error("tls.client_ca (mutual TLS) needs tls.cert and tls.key")]
     ClientCaWithoutTls,
+    #[error("invalid replica_id `{0}`: 1 to 128 visible ASCII characters")]
+    ReplicaId(String),
 }
 
 /// Command-line flags; each also reads its POLICYSTOP_* environment variable.
@@ -224,6 +242,12 @@ pub struct Cli {
     /// libtorch's profiling graph executor: true or false.
     #[arg(long, env = "POLICYSTOP_JIT_PROFILING")]
     pub jit_profiling: Option<bool>,
+    /// Where the detectors run: cpu (default), cuda or cuda:N.
+    #[arg(long, env = "POLICYSTOP_DEVICE")]
+    pub device: Option<ComputeDevice>,
+    /// This replica's name in the `policystop-replica` response header (default: the host name).
+    #[arg(long, env = "POLICYSTOP_REPLICA_ID")]
+    pub replica_id: Option<String>,
     /// Score whole-prefix detectors only every k-th step (costs up to k-1 steps of detection delay).
     #[arg(long, env = "POLICYSTOP_SCORE_EVERY")]
     pub score_every: Option<usize>,
@@ -289,6 +313,8 @@ impl Config {
             max_batch,
             batch_wait_us,
             jit_profiling,
+            device,
+            replica_id,
             score_every,
             max_message_bytes,
             log_format,
@@ -320,6 +346,10 @@ impl Config {
         set(&mut self.inference.max_batch, max_batch);
         set(&mut self.inference.batch_wait_us, batch_wait_us);
         set(&mut self.inference.jit_profiling, jit_profiling);
+        set(&mut self.inference.device, device);
+        if replica_id.is_some() {
+            self.replica_id = replica_id;
+        }
         set(&mut self.sessions.score_every, score_every);
         set(&mut self.max_message_bytes, max_message_bytes);
         set(&mut self.log_format, log_format);
@@ -371,7 +401,24 @@ impl Config {
             (None, None) if self.tls.client_ca.is_some() => return Err(ConfigError::ClientCaWithoutTls),
             _ => {}
         }
+        if let Some(id) = &self.replica_id {
+            if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
+                return Err(ConfigError::ReplicaId(id.clone()));
+            }
+        }
         Ok(())
+    }
+
+    /// `replica_id`, or the kernel's host name (in a container, the container's; in Kubernetes,
+    /// the pod's), or `unnamed`.
+    pub fn replica_name(&self) -> String {
+        self.replica_id.clone().unwrap_or_else(|| {
+            std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .ok()
+                .map(|h| h.trim().to_owned())
+                .filter(|h| !h.is_empty() && h.len() <= 128 && h.bytes().all(|b| b.is_ascii_graphic()))
+                .unwrap_or_else(|| "unnamed".into())
+        })
     }
 
     /// The metrics address, or `None` when disabled.
@@ -448,6 +495,24 @@ mod tests {
         let mut config = Config::default();
         config.apply(Cli { max_concurrent_streams: Some(0), ..Cli::default() });
         assert!(matches!(config.validate(), Err(ConfigError::Zero("limits.max_concurrent_streams"))));
+    }
+
+    #[test]
+    fn device_and_replica_id_come_from_the_file_or_the_flags() {
+        let mut config = Config::from_toml(
+            "replica_id = \"server-1\"\n[inference]\ndevice = \"cuda:1\"\n",
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap();
+        assert_eq!(config.inference.device, ComputeDevice::Cuda(1));
+        assert_eq!(config.replica_name(), "server-1");
+        config.apply(Cli { device: Some(ComputeDevice::Cpu), ..Cli::default() });
+        assert_eq!(config.inference.device, ComputeDevice::Cpu);
+        let err = Config::from_toml("[inference]\ndevice = \"tpu\"\n", std::path::Path::new("t.toml")).unwrap_err();
+        assert!(err.to_string().contains("invalid device `tpu`"), "{err}");
+        config.apply(Cli { replica_id: Some("two words".into()), ..Cli::default() });
+        assert!(matches!(config.validate(), Err(ConfigError::ReplicaId(_))));
+        assert!(!Config::default().replica_name().is_empty(), "the host name, or `unnamed`");
     }
 
     #[test]

@@ -21,6 +21,8 @@ pub enum BundleError {
     Load(tch::TchError),
     #[error("warm-up inference failed: {0}")]
     WarmUp(#[from] InferenceError),
+    #[error("the module cannot run on {device}: warm-up failed: {source}")]
+    WarmUpOnDevice { device: crate::device::ComputeDevice, source: InferenceError },
 }
 
 /// A failed libtorch call or a module that broke its contract.

@@ -5,6 +5,7 @@ pub mod auth;
 pub mod bundle;
 pub mod config;
 pub mod convert;
+pub mod device;
 pub mod episode;
 pub mod error;
 pub mod health;

@@ -98,6 +98,8 @@ pub struct ScoringModule {
     stream: Option<StreamSpec>,
     /// An optional method that returned something unusable; warm-up refuses the bundle.
     bad_extension: Option<String>,
+    /// Where the module's parameters live; inputs are copied there per call.
+    device: tch::Device,
 }
 
 impl ScoringModule {
@@ -138,7 +140,12 @@ impl ScoringModule {
         if receptive_field.is_some() && stream.is_some() {
             bad_extension = Some("the module declares both receptive_field() and stream_spec(): one or the other".into());
         }
-        ScoringModule { module, obs_dim, act_width, receptive_field, stream, bad_extension }
+        ScoringModule { module, obs_dim, act_width, receptive_field, stream, bad_extension, device: tch::Device::Cpu }
+    }
+
+    /// Declares the device the module was loaded onto (`CModule::load_data_on_device`).
+    pub fn on_device(self, device: tch::Device) -> Self {
+        ScoringModule { device, ..self }
     }
 
     /// Declares a stream as if the module had `stream_spec()`: for tests of the session logic,
@@ -179,6 +186,7 @@ impl ScoringModule {
             Tensor::from_slice(&batch.act).view([b, t, self.act_width as i64]),
             Tensor::from_slice(&batch.lengths),
         ]
+        .map(|x| x.to_device(self.device))
     }
 
     /// Raw score of the full prefix of each episode: `[B]`.
@@ -201,7 +209,7 @@ impl ScoringModule {
                 expected: vec![b, spec.window as i64, b * spec.state_size as i64],
             });
         }
-        let state = Tensor::from_slice(&batch.state).view([b, spec.state_size as i64]);
+        let state = Tensor::from_slice(&batch.state).view([b, spec.state_size as i64]).to_device(self.device);
         let [obs, act, lengths] = self.inputs(batch);
         let inputs = [state, obs, act, lengths].map(tch::IValue::Tensor);
         match self.module.method_is("score_step", &inputs)? {
@@ -227,7 +235,7 @@ fn to_scores(out: Tensor, method: &'static str, expected: Vec<i64>) -> Result<Ve
     if out.size() != expected {
         return Err(InferenceError::Shape { method, got: out.size(), expected });
     }
-    let scores = Vec::<f32>::try_from(out.to_kind(Kind::Float).contiguous().view(-1))?;
+    let scores = Vec::<f32>::try_from(out.to_device(tch::Device::Cpu).to_kind(Kind::Float).contiguous().view(-1))?;
     Ok(scores)
 }
 

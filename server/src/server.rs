@@ -17,6 +17,7 @@ use tracing::{error, info, warn};
 use crate::auth::{AuthLayer, AuthToken};
 use crate::bundle::{self, LoadOutcome};
 use crate::config::Config;
+use crate::device::ComputeDevice;
 use crate::health::Health;
 use crate::inference::InferencePool;
 use crate::pb::policy_stop_server::PolicyStopServer;
@@ -27,7 +28,9 @@ use crate::{metrics, pb};
 /// Serves until `shutdown` resolves, then drains: health NOT_SERVING, open streams end after
 /// their in-flight step, and the process waits at most `shutdown_grace_ms` for connections.
 pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
-    // Secrets and certificates first: a misconfigured server must not start at all.
+    // Secrets, certificates and the device first: a misconfigured server must not start at all.
+    let device = config.inference.device;
+    device.check_available()?;
     let auth_token = config.auth.token_file.as_deref().map(AuthToken::from_file).transpose()?;
     let tls = crate::tls::server_tls(&config.tls, config.limits.tls_handshake_timeout())?;
     if !config.listen.ip().is_loopback() && (tls.is_none() || auth_token.is_none()) {
@@ -54,6 +57,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
         sessions: SessionTable::new(config.sessions.max_sessions),
         session_config: config.sessions.clone(),
         shutdown: token.clone(),
+        replica: config.replica_name().parse().context("replica name as a header value")?,
     });
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
@@ -68,8 +72,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
 
-    info!(addr = %local, "gRPC listening; loading bundles");
-    tokio::spawn(load_detectors(config.models_dir.clone(), Arc::clone(&state), health.clone()));
+    info!(addr = %local, %device, replica = %config.replica_name(), "gRPC listening; loading bundles");
+    tokio::spawn(load_detectors(config.models_dir.clone(), device, Arc::clone(&state), health.clone()));
 
     let drain = {
         let (health, token) = (health.clone(), token.clone());
@@ -113,9 +117,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
     Ok(())
 }
 
-async fn load_detectors(models_dir: PathBuf, state: Arc<ServiceState>, health: Health) {
+async fn load_detectors(models_dir: PathBuf, device: ComputeDevice, state: Arc<ServiceState>, health: Health) {
     let dir = models_dir.clone();
-    let outcomes = match tokio::task::spawn_blocking(move || bundle::load_models_dir(&dir)).await {
+    let outcomes = match tokio::task::spawn_blocking(move || bundle::load_models_dir(&dir, device)).await {
         Ok(Ok(outcomes)) => outcomes,
         Ok(Err(e)) => {
             error!(models_dir = %models_dir.display(), "cannot read the models directory: {e}");

@@ -10,6 +10,7 @@ use futures::Stream;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
+use tonic::metadata::{Ascii, MetadataValue};
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::{debug, info, warn};
 
@@ -33,6 +34,8 @@ pub struct ServiceState {
     pub sessions: Arc<SessionTable>,
     pub session_config: SessionConfig,
     pub shutdown: CancellationToken,
+    /// Sent as `policystop-replica` with every StopCheck and ScoreEpisodes response.
+    pub replica: MetadataValue<Ascii>,
 }
 
 #[derive(Clone)]
@@ -58,6 +61,17 @@ impl ServiceState {
 
 type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::StopCheckResponse, Status>> + Send>>;
 
+impl PolicyStopService {
+    /// Behind a balancer, the client learns from the response headers which replica holds its
+    /// session (and a failover test which robots a killed replica served).
+    fn with_replica_header<T>(&self, mut response: Response<T>) -> Response<T> {
+        response.metadata_mut().insert(REPLICA_HEADER, self.state.replica.clone());
+        response
+    }
+}
+
+pub const REPLICA_HEADER: &str = "policystop-replica";
+
 #[tonic::async_trait]
 impl PolicyStop for PolicyStopService {
     type StopCheckStream = ResponseStream;
@@ -69,7 +83,7 @@ impl PolicyStop for PolicyStopService {
         self.state.detectors()?;
         let (tx, rx) = mpsc::channel(8);
         tokio::spawn(run_stop_check(Arc::clone(&self.state), request.into_inner(), tx));
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        Ok(self.with_replica_header(Response::new(Box::pin(ReceiverStream::new(rx)))))
     }
 
     async fn score_episodes(
@@ -80,7 +94,7 @@ impl PolicyStop for PolicyStopService {
         if let Err(status) = &result {
             metrics::record_rpc_error("ScoreEpisodes", status.code());
         }
-        result.map(Response::new)
+        result.map(|r| self.with_replica_header(Response::new(r)))
     }
 
     async fn list_detectors(

@@ -121,6 +121,12 @@ class Session:
         return end.code if end else None
 
     @property
+    def replica(self) -> str | None:
+        """The server replica holding the session's current stream (after a reconnect through a
+        balancer, the one it resumed on); None from a server that names none."""
+        return self._stream.replica()
+
+    @property
     def accepted_steps(self) -> int:
         return len(self._ledger.accepted_steps)
 

@@ -21,6 +21,8 @@ from policystop.v1 import policystop_pb2 as pb
 from policystop.v1 import policystop_pb2_grpc as pb_grpc
 
 READER_THREAD_PREFIX = "policystop-stopcheck-reader"
+# The response header naming the server replica that holds a stream (server/src/service.rs).
+REPLICA_HEADER = "policystop-replica"
 
 
 _HALF_CLOSE = object()
@@ -84,6 +86,15 @@ class StopCheckStream:
             return self._responses.get(timeout=max(timeout_s, 0.0))
         except queue.Empty:
             return None
+
+    def replica(self) -> str | None:
+        """The replica that answered this stream (its `policystop-replica` header), or None from a
+        server that names none. Blocks until the response headers arrive: call it once the
+        stream has answered."""
+        for key, value in self._call.initial_metadata() or ():
+            if key == REPLICA_HEADER:
+                return value
+        return None
 
     def half_close(self) -> None:
         self._requests.put(_HALF_CLOSE)
