@@ -28,6 +28,16 @@ install_python_env() {
   echo "$want" > "$stamp"
 }
 
+# Debian packages the tests run for real: HAProxy, the fleet's balancer (tests/test_k8s_manifests.py
+# checks its configuration with `haproxy -c`; bench/serving/fleet.py measures through it).
+install_system_packages() {
+  command -v haproxy >/dev/null 2>&1 && return 0
+  local sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+  log "installing haproxy (Debian's package)"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends haproxy >/dev/null
+}
+
 build_server() {
   log "building policystop-server (release)"
   # torch-sys finds libtorch through the python3 on PATH (LIBTORCH_USE_PYTORCH).

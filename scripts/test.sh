@@ -3,6 +3,7 @@
 # real server binary. Installs what it needs on first use.
 source "$(dirname "$0")/bootstrap.sh"
 install_python_env
+install_system_packages
 build_server
 cd "$ROOT"
 log "cargo clippy"

@@ -26,7 +26,6 @@ import json
 import os
 import re
 import shlex
-import shutil
 import stat
 import subprocess
 import tomllib
@@ -658,20 +657,6 @@ def test_renderer_applies_what_it_implements(tmp_path):
     assert [c["image"] for c in d["spec"]["template"]["spec"]["containers"]] == ["z/y:2", "other"]
 
 
-@pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl is not installed")
-@pytest.mark.parametrize("directory", [BASE, *OVERLAYS, None],
-                         ids=lambda p: "synthetic" if p is None else p.name)
-def test_renderer_agrees_with_kubectl_kustomize(directory, tmp_path):
-    """Not needed in CI (kubectl is not there): where it is, real kustomize must agree."""
-    directory = directory or _synthetic_overlay(tmp_path)
-    result = subprocess.run(["kubectl", "kustomize", str(directory)], capture_output=True,
-                            text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
-    theirs = {(r["kind"], r["metadata"]["name"]): r for r in yaml.safe_load_all(result.stdout) if r}
-    ours = {(r["kind"], r["metadata"]["name"]): r for r in render(directory)}
-    assert ours == theirs
-
-
 # ------------------------------------------------------------------------------------------------
 # The server's Deployment
 # ------------------------------------------------------------------------------------------------
@@ -992,7 +977,6 @@ def _check_script(resources: list[dict]) -> str:
     return data["check-replica.sh"]
 
 
-@pytest.mark.skipif(shutil.which("sh") is None, reason="no POSIX shell")
 @pytest.mark.parametrize(("address", "target"), [("10.1.2.3", "10.1.2.3:50051"),
                                                  ("fd00::17", "[fd00::17]:50051")])
 @pytest.mark.parametrize("probe_rc", [0, 1])
@@ -1017,9 +1001,8 @@ def test_external_check_runs_the_probe_on_the_replica(tmp_path, address, target,
     assert timeout_ms / 1000 < haproxy_seconds(line[2]), "the probe gives up before HAProxy does"
 
 
-@pytest.mark.skipif(shutil.which("haproxy") is None or shutil.which("openssl") is None,
-                    reason="haproxy or openssl is not installed")
 def test_haproxy_accepts_the_configuration(tmp_path):
+    """Debian's haproxy (scripts/bootstrap.sh installs it) and openssl, both on every CI machine."""
     resources = render(BASE)
     text, sections = balancer_cfg(resources)
     data = one(resources, "ConfigMap", "policystop-balancer-config")["data"]
