@@ -7,10 +7,15 @@
 #   client    client image: once the server is healthy, ScoreEpisodes tables + guarded StopCheck
 #             rollouts against server:50051; the report goes to the repository's report/
 #             (POLICYSTOP_REPORT_DIR)
-#   client-2  (profile "fleet") a second simulated robot against the same server, on a private copy
+#   server-2  (profile "fleet") a second replica of the server on the same models
+#   balancer  (profile "fleet") HAProxy in front of both replicas (deploy/balancer/haproxy.cfg):
+#             gRPC health checks per replica, each StopCheck stream on one replica for its life,
+#             new streams and ScoreEpisodes calls spread over the healthy ones
+#   client-2  (profile "fleet") a second simulated robot, through the balancer, on a private copy
 #             of the work folder; report in report/client-2
 #
-# Images: deploy/build-images.sh (policystop/server:latest, policystop/client:latest).
+# Images: deploy/build-images.sh (policystop/server:latest, policystop/client:latest,
+#         policystop/balancer:latest).
 # Run:    docker-compose -f deploy/docker-compose.yml up        (the server stays up: Ctrl-C)
 #         deploy/test-compose.sh                                (runs it to completion, checks it)
 # Works with docker-compose 1.29 (Debian bookworm) and Compose v2 (`docker compose`).
@@ -35,11 +40,14 @@ services:
       - --seed=${POLICYSTOP_SEED:-0}
       - --workdir=/work/runs
 
-  server:
+  server: &server
     image: ${POLICYSTOP_SERVER_IMAGE:-policystop/server:latest}
     init: true
     command: ["--models-dir", "/work/runs/models", "--listen", "0.0.0.0:50051",
               "--metrics-listen", "0.0.0.0:9464"]
+    environment:
+      # Sent in the `policystop-replica` response header: which replica holds a robot's stream.
+      POLICYSTOP_REPLICA_ID: server-1
     volumes:
       - ${POLICYSTOP_RUNS:-runs}:/work/runs:ro
     depends_on:
@@ -55,6 +63,32 @@ services:
       start_period: 300s
     # Uncomment to reach the server from the host (grpcurl, grpc_health_probe, Prometheus):
     # ports: ["127.0.0.1:50051:50051", "127.0.0.1:9464:9464"]
+
+  server-2:
+    <<: *server
+    profiles: ["fleet"]
+    environment:
+      POLICYSTOP_REPLICA_ID: server-2
+
+  balancer:
+    image: ${POLICYSTOP_BALANCER_IMAGE:-policystop/balancer:latest}
+    profiles: ["fleet"]
+    init: true
+    depends_on:
+      server:
+        condition: service_healthy
+      server-2:
+        condition: service_healthy
+    healthcheck:
+      # Health through the balancer: SERVING when it reaches a healthy replica.
+      test: ["CMD", "/opt/policystop/bin/policystop-health-probe", "127.0.0.1:50051", "--timeout-ms", "2000"]
+      interval: 2s
+      timeout: 3s
+      retries: 3
+      start_period: 30s
+    # The host reaches the fleet on a loopback port Docker picks (`docker-compose port balancer
+    # 50051` prints it); deploy/test-compose.sh --fleet runs its failover drill through it.
+    ports: ["127.0.0.1::50051"]
 
   client:
     <<: *client
@@ -79,7 +113,7 @@ services:
     <<: *client
     profiles: ["fleet"]
     depends_on:
-      server:
+      balancer:
         condition: service_healthy
     # `evaluate` writes its guarded rollouts into the work folder, so two clients must not share
     # one: this robot evaluates on a private copy of what `prepare` made (without any guarded
@@ -92,7 +126,7 @@ services:
       - --preset=${POLICYSTOP_PRESET:-small}
       - --tasks=${POLICYSTOP_TASKS:-feeding}
       - --seed=${POLICYSTOP_SEED:-0}
-      - --server=server:50051
+      - --server=balancer:50051
       - --workdir=/tmp/runs
       - --report=/report/client-2
     volumes:

@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# CI step (separate from ./scripts/test.sh): builds the base image (if needed) and the two images,
+# CI step (separate from ./scripts/test.sh): builds the base image (if needed) and the images,
 # runs a short compose benchmark to completion and checks the report folder.
 #
 #   deploy/test-compose.sh [--skip-build] [--fleet]
 #
 #   --skip-build   use the images as they are (fails if one is missing)
-#   --fleet        also start client-2 (a second robot, profile "fleet") and check its report
+#   --fleet        also start the fleet (profile "fleet": server-2, the HAProxy balancer, client-2
+#                  through the balancer) and check client-2's report; then the failover drill
+#                  (bench/failover.py, from this machine's .venv): 32 robots stream through the
+#                  balancer, server-2 is killed with SIGKILL mid-episode and started again
+#                  (report/failover.json)
 # Environment:
 #   BASE_IMAGE                    as for build-images.sh (default: the local debootstrap base)
 #   POLICYSTOP_COMPOSE_TIMEOUT_S  bound on the compose run (default 2400 s)
@@ -24,6 +28,7 @@ export POLICYSTOP_PRESET="${POLICYSTOP_PRESET:-smoke}"
 PROJECT="${POLICYSTOP_COMPOSE_PROJECT:-policystop-test}"
 export POLICYSTOP_CLIENT_IMAGE="${POLICYSTOP_CLIENT_IMAGE:-policystop/client:latest}"
 export POLICYSTOP_SERVER_IMAGE="${POLICYSTOP_SERVER_IMAGE:-policystop/server:latest}"
+export POLICYSTOP_BALANCER_IMAGE="${POLICYSTOP_BALANCER_IMAGE:-policystop/balancer:latest}"
 SKIP_BUILD=0 FLEET=0
 for arg in "$@"; do
   case "$arg" in
@@ -38,9 +43,12 @@ fail() { log "FAILED: $*"; exit 1; }
 
 if [ "$SKIP_BUILD" = 0 ]; then
   SERVER_IMAGE="$POLICYSTOP_SERVER_IMAGE" CLIENT_IMAGE="$POLICYSTOP_CLIENT_IMAGE" \
+  BALANCER_IMAGE="$POLICYSTOP_BALANCER_IMAGE" \
     timeout "$BUILD_TIMEOUT_S" "$DEPLOY/build-images.sh" || fail "building the images"
 fi
-for image in "$POLICYSTOP_SERVER_IMAGE" "$POLICYSTOP_CLIENT_IMAGE"; do
+images=("$POLICYSTOP_SERVER_IMAGE" "$POLICYSTOP_CLIENT_IMAGE")
+[ "$FLEET" = 1 ] && images+=("$POLICYSTOP_BALANCER_IMAGE")
+for image in "${images[@]}"; do
   docker image inspect "$image" >/dev/null 2>&1 || fail "no image $image (run deploy/build-images.sh)"
 done
 
@@ -98,9 +106,13 @@ for service in "${clients[@]}"; do
   log "$service exited with $code"
   [ "$code" = 0 ] || status=1
 done
-health="$(docker inspect -f '{{.State.Health.Status}}' "$(compose ps -q server)")"
-log "server health at the end: $health"
-[ "$health" = healthy ] || status=1
+servers=(server)
+[ "$FLEET" = 1 ] && servers+=(server-2 balancer)
+for service in "${servers[@]}"; do
+  health="$(docker inspect -f '{{.State.Health.Status}}' "$(compose ps -q "$service")")"
+  log "$service health at the end: $health"
+  [ "$health" = healthy ] || status=1
+done
 [ "$status" = 0 ] || fail "a client failed or the server is not healthy"
 
 # The report folder.
@@ -116,4 +128,16 @@ check_report() { # dir
 }
 check_report "$REPORT"
 [ "$FLEET" = 1 ] && check_report "$REPORT/client-2"
+
+if [ "$FLEET" = 1 ]; then
+  ROOT="$(cd "$DEPLOY/.." && pwd)"
+  PYTHON="${POLICYSTOP_PYTHON:-$ROOT/.venv/bin/python}"
+  [ -x "$PYTHON" ] || fail "no $PYTHON for the failover drill (scripts/test.sh or the README's set-up makes it)"
+  port="$(compose port balancer 50051 | awk -F: '{print $NF}')"
+  victim="$(compose ps -q server-2)"
+  log "failover drill through the balancer (127.0.0.1:$port): 32 robots, SIGKILL server-2 mid-episode"
+  (cd "$ROOT" && timeout 600 "$PYTHON" -m bench.failover --target "127.0.0.1:$port" --victim server-2 \
+      --kill "docker kill -s KILL $victim" --restart "docker start $victim" \
+      --report "$REPORT/failover.json") || fail "the failover drill (report: $REPORT/failover.json)"
+fi
 log "OK: compose $POLICYSTOP_PRESET run completed in $(( SECONDS - start )) s; report in $REPORT"
