@@ -43,7 +43,7 @@ def test_killing_a_replica_loses_no_step_and_its_robots_resume_on_the_survivor(f
                                 channel_options=[("grpc.lb_policy_name", "round_robin"),
                                                  ("grpc.default_authority", "localhost")])
     finally:
-        for server in (a, *restarted):
+        for server in (a, b, *restarted):
             server.stop()
     text = json.dumps(report, indent=2)
     assert report["verdict"] == "PASS", text

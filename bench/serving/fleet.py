@@ -13,7 +13,7 @@ deploy/balancer/haproxy.cfg, its addresses set through the environment as the im
   backend are this one server, so only the hop differs.
 - **Capacity**: for each bundle, a server pinned to one core (taskset, one inference worker, one
   intra-op thread) under 10 Hz sessions from a load generator on the other core; the session count
-  doubles from 16 while p99 <= 10 ms with no error, then the midpoint between the last pass and
+  doubles from 4 while p99 <= 10 ms with no error, then the midpoint between the last pass and
   the first miss is tried once. The largest passing count is the kind's sessions per core.
 
 Writes `fleet.json` to `--out` and prints a Markdown summary for BENCHMARKS.md. On a 2-core machine
@@ -109,7 +109,7 @@ class Fleet:
                 print(f"capacity {detector} {n}: {summary(result)}", flush=True)
                 return passes(result)
 
-            n, best, worst = 16, 0, None
+            n, best, worst = 4, 0, None
             while n <= self.args.max_sessions:
                 if not trial(n):
                     worst = n

@@ -284,3 +284,52 @@ def test_tranad_attention_equals_torch_multihead_attention(queries, keys, window
     torch.manual_seed(1)
     torch.testing.assert_close(trained, reference(query, memory, memory, need_weights=False)[0],
                                rtol=0, atol=0)
+
+
+# Tensor factories: inside a scripted method, each must take its device from an input, or it makes
+# CPU tensors whatever device the server loaded the module onto (`--device cuda`), and the bundle
+# is refused there at warm-up.
+FACTORY_OPS = {"aten::zeros", "aten::ones", "aten::arange", "aten::full", "aten::empty",
+               "aten::eye", "aten::linspace", "aten::rand", "aten::randn", "aten::scalar_tensor",
+               "aten::tensor"}
+
+
+def device_pinned_factories(graph) -> list[str]:
+    found = []
+
+    def walk(block):
+        for node in block.nodes():
+            for inner in node.blocks():
+                walk(inner)
+            if node.kind() not in FACTORY_OPS:
+                continue
+            names = [a.name for a in torch._C.parse_schema(node.schema()).arguments]
+            if "device" not in names:
+                continue
+            device = list(node.inputs())[names.index("device")]
+            if device.node().kind() == "prim::Constant":
+                found.append(str(node).strip())
+
+    walk(graph)
+    return found
+
+
+def test_the_device_lint_finds_a_factory_pinned_to_the_cpu():
+    class Pinned(torch.nn.Module):
+        def forward(self, x):
+            return x + torch.zeros(x.shape[0])
+
+    class Follows(torch.nn.Module):
+        def forward(self, x):
+            return x + torch.zeros(x.shape[0], device=x.device)
+
+    assert device_pinned_factories(torch.jit.script(Pinned()).forward.graph)
+    assert device_pinned_factories(torch.jit.script(Follows()).forward.graph) == []
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_exported_modules_make_their_tensors_on_the_inputs_device(bundles, kind):
+    module, _ = bundles[kind]
+    for method in ("forward", "score_last", "score_step"):
+        if hasattr(module, method):
+            assert device_pinned_factories(getattr(module, method).graph) == [], method

@@ -35,6 +35,8 @@ data:
         log global
         option httplog
         option dontlognull
+        # A StopCheck step is a small message that must go out at once: no coalescing of writes.
+        option http-no-delay
         timeout connect 2s
         # Long-lived StopCheck streams: a robot's connection lives across its episodes, and a
         # stream can be quiet between steps; these only bound inactivity.
