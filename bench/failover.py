@@ -1,12 +1,12 @@
 """Failover drill: simulated robots stream StopCheck episodes through a balancer in front of
 several server replicas; one replica is killed (SIGKILL) mid-episode, then brought back.
 
-    python -m bench.failover --target 127.0.0.1:PORT --victim server-2 \\
+    python -m bench.failover --target 127.0.0.1:PORT --victim REPLICA_ID \\
         --kill 'docker kill -s KILL CONTAINER' --restart 'docker start CONTAINER'
 
 Run from the repository root. `--target` is the balancer (deploy/docker-compose.yml, profile
-"fleet"; deploy/test-compose.sh --fleet runs this drill), or, with `--client-balanced A,B,...`,
-the replicas themselves behind grpc's own round_robin policy (tests/test_failover.py). Replicas
+"fleet"; deploy/test-compose.sh --fleet runs this drill); `drill()` also takes the replicas
+themselves as `ipv4:A,B` behind gRPC's own round_robin policy (tests/test_failover.py). Replicas
 are told apart by the `policystop-replica` header their responses carry (`--replica-id`).
 
 1. Reference: every robot streams its episode (seeded; `--seed`) without any fault; its scores

@@ -17,8 +17,7 @@ RUN apt-get update \
 COPY bin/ /opt/policystop/bin/
 # The compose fleet's addresses (docker-compose.yml); override them for another layout.
 ENV POLICYSTOP_BALANCER_LISTEN=:50051 \
-    POLICYSTOP_REPLICA_1=server:50051 \
-    POLICYSTOP_REPLICA_2=server-2:50051 \
+    POLICYSTOP_REPLICAS=server:50051 \
     POLICYSTOP_DNS=127.0.0.11:53
 COPY haproxy.cfg /etc/haproxy/haproxy.cfg
 # Fails the build on a configuration HAProxy does not accept.

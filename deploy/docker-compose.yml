@@ -7,8 +7,8 @@
 #   client    client image: once the server is healthy, ScoreEpisodes tables + guarded StopCheck
 #             rollouts against server:50051; the report goes to the repository's report/
 #             (POLICYSTOP_REPORT_DIR)
-#   server-2  (profile "fleet") a second replica of the server on the same models
-#   balancer  (profile "fleet") HAProxy in front of both replicas (deploy/balancer/haproxy.cfg):
+#   balancer  (profile "fleet") HAProxy in front of every replica of `server` (run N of them with
+#             `up --scale server=N`; deploy/balancer/haproxy.cfg):
 #             gRPC health checks per replica, each StopCheck stream on one replica for its life,
 #             new streams and ScoreEpisodes calls spread over the healthy ones
 #   client-2  (profile "fleet") a second simulated robot, through the balancer, on a private copy
@@ -40,14 +40,13 @@ services:
       - --seed=${POLICYSTOP_SEED:-0}
       - --workdir=/work/runs
 
-  server: &server
+  server:
     image: ${POLICYSTOP_SERVER_IMAGE:-policystop/server:latest}
     init: true
     command: ["--models-dir", "/work/runs/models", "--listen", "0.0.0.0:50051",
               "--metrics-listen", "0.0.0.0:9464"]
-    environment:
-      # Sent in the `policystop-replica` response header: which replica holds a robot's stream.
-      POLICYSTOP_REPLICA_ID: server-1
+    # Each replica names itself in the `policystop-replica` response header by its host name (the
+    # container's id), so a robot behind the balancer knows which replica holds its stream.
     volumes:
       - ${POLICYSTOP_RUNS:-runs}:/work/runs:ro
     depends_on:
@@ -64,20 +63,12 @@ services:
     # Uncomment to reach the server from the host (grpcurl, grpc_health_probe, Prometheus):
     # ports: ["127.0.0.1:50051:50051", "127.0.0.1:9464:9464"]
 
-  server-2:
-    <<: *server
-    profiles: ["fleet"]
-    environment:
-      POLICYSTOP_REPLICA_ID: server-2
-
   balancer:
     image: ${POLICYSTOP_BALANCER_IMAGE:-policystop/balancer:latest}
     profiles: ["fleet"]
     init: true
     depends_on:
       server:
-        condition: service_healthy
-      server-2:
         condition: service_healthy
     healthcheck:
       # Health through the balancer: SERVING when it reaches a healthy replica.

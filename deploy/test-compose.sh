@@ -5,11 +5,11 @@
 #   deploy/test-compose.sh [--skip-build] [--fleet]
 #
 #   --skip-build   use the images as they are (fails if one is missing)
-#   --fleet        also start the fleet (profile "fleet": server-2, the HAProxy balancer, client-2
-#                  through the balancer) and check client-2's report; then the failover drill
-#                  (bench/failover.py, from this machine's .venv): 32 robots stream through the
-#                  balancer, server-2 is killed with SIGKILL mid-episode and started again
-#                  (report/failover.json)
+#   --fleet        also start the fleet (profile "fleet": POLICYSTOP_REPLICAS replicas of the
+#                  server, default 2, the HAProxy balancer, client-2 through the balancer) and
+#                  check client-2's report; then the failover drill (bench/failover.py, from this
+#                  machine's .venv): 32 robots stream through the balancer, the last replica is
+#                  killed with SIGKILL mid-episode and started again (report/failover.json)
 # Environment:
 #   BASE_IMAGE                    as for build-images.sh (default: the local debootstrap base)
 #   POLICYSTOP_COMPOSE_TIMEOUT_S  bound on the compose run (default 2400 s)
@@ -56,7 +56,11 @@ files=(-f "$DEPLOY/docker-compose.yml")
 
 if docker compose version >/dev/null 2>&1; then COMPOSE=(docker compose); else COMPOSE=(docker-compose); fi
 profiles=()
-[ "$FLEET" = 1 ] && profiles=(--profile fleet)
+up_args=()
+if [ "$FLEET" = 1 ]; then
+  profiles=(--profile fleet)
+  up_args=(--scale "server=${POLICYSTOP_REPLICAS:-2}")
+fi
 compose() { "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "${profiles[@]}" "$@"; }
 
 export POLICYSTOP_REPORT_DIR="${POLICYSTOP_REPORT_DIR:-$(mktemp -d /tmp/policystop-compose-report.XXXXXX)}"
@@ -88,7 +92,7 @@ start=$SECONDS
 clients=(client)
 [ "$FLEET" = 1 ] && clients+=(client-2)
 rc=0
-timeout "$COMPOSE_TIMEOUT_S" "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "${profiles[@]}" up -d "${clients[@]}" || rc=$?
+timeout "$COMPOSE_TIMEOUT_S" "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "${profiles[@]}" up -d "${up_args[@]}" "${clients[@]}" || rc=$?
 if [ "$rc" != 0 ]; then
   compose logs --no-color --tail=50 || true
   [ "$rc" = 124 ] && fail "out of time (${COMPOSE_TIMEOUT_S} s) before the clients started"
@@ -106,12 +110,14 @@ for service in "${clients[@]}"; do
   log "$service exited with $code"
   [ "$code" = 0 ] || status=1
 done
-servers=(server)
-[ "$FLEET" = 1 ] && servers+=(server-2 balancer)
-for service in "${servers[@]}"; do
-  health="$(docker inspect -f '{{.State.Health.Status}}' "$(compose ps -q "$service")")"
-  log "$service health at the end: $health"
-  [ "$health" = healthy ] || status=1
+services=(server)
+[ "$FLEET" = 1 ] && services+=(balancer)
+for service in "${services[@]}"; do
+  for cid in $(compose ps -q "$service"); do
+    health="$(docker inspect -f '{{.State.Health.Status}}' "$cid")"
+    log "$service ${cid:0:12} health at the end: $health"
+    [ "$health" = healthy ] || status=1
+  done
 done
 [ "$status" = 0 ] || fail "a client failed or the server is not healthy"
 
@@ -134,9 +140,13 @@ if [ "$FLEET" = 1 ]; then
   PYTHON="${POLICYSTOP_PYTHON:-$ROOT/.venv/bin/python}"
   [ -x "$PYTHON" ] || fail "no $PYTHON for the failover drill (scripts/test.sh or the README's set-up makes it)"
   port="$(compose port balancer 50051 | awk -F: '{print $NF}')"
-  victim="$(compose ps -q server-2)"
-  log "failover drill through the balancer (127.0.0.1:$port): 32 robots, SIGKILL server-2 mid-episode"
-  (cd "$ROOT" && timeout 600 "$PYTHON" -m bench.failover --target "127.0.0.1:$port" --victim server-2 \
+  replicas=($(compose ps -q server))
+  [ "${#replicas[@]}" -ge 2 ] || fail "the fleet has ${#replicas[@]} server replica(s); the drill needs 2 or more"
+  victim="${replicas[-1]}"
+  # A replica's id (the policystop-replica header) is its host name: the container's.
+  name="$(docker inspect -f '{{.Config.Hostname}}' "$victim")"
+  log "failover drill through the balancer (127.0.0.1:$port): 32 robots over ${#replicas[@]} replicas, SIGKILL $name mid-episode"
+  (cd "$ROOT" && timeout 600 "$PYTHON" -m bench.failover --target "127.0.0.1:$port" --victim "$name" \
       --kill "docker kill -s KILL $victim" --restart "docker start $victim" \
       --report "$REPORT/failover.json") || fail "the failover drill (report: $REPORT/failover.json)"
 fi

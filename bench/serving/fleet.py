@@ -9,8 +9,8 @@ deploy/balancer/haproxy.cfg, its addresses set through the environment as the im
 
 - **Hop**: one server (core 1) and HAProxy (core 0, beside the load generator) in front of it;
   the same StopCheck load (`--hop-sessions` sessions at 10 Hz, `--steps` steps) straight to the
-  server and through HAProxy, alternated `--repeats` times in one run. Both entries of the
-  backend are this one server, so only the hop differs.
+  server and through HAProxy, alternated `--repeats` times in one run. The backend is this one
+  server, so only the hop differs.
 - **Capacity**: for each bundle, a server pinned to one core (taskset, one inference worker, one
   intra-op thread) under 10 Hz sessions from a load generator on the other core; the session count
   doubles from 4 while p99 <= 10 ms with no error, then the midpoint between the last pass and
@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import tempfile
 import time
@@ -72,15 +73,16 @@ class Fleet:
         port = free_port()
         config = REPO / "deploy/balancer/haproxy.cfg"
         env = {**os.environ, "POLICYSTOP_BALANCER_LISTEN": f"127.0.0.1:{port}",
-               "POLICYSTOP_REPLICA_1": server.target, "POLICYSTOP_REPLICA_2": server.target,
-               "POLICYSTOP_DNS": "127.0.0.1:53"}
+               "POLICYSTOP_REPLICAS": server.target, "POLICYSTOP_DNS": "127.0.0.1:53"}
         with tempfile.TemporaryDirectory() as tmp:
             # The image keeps the check and the probe in /opt/policystop/bin; here, the checkout's.
             check = REPO / "deploy/balancer/grpc-health-check"
             probe_dir = Path(self.args.probe).parent
+            # and one replica at a fixed address instead of the DNS-filled slots.
             text = (config.read_text()
                     .replace("/opt/policystop/bin/grpc-health-check", str(check))
                     .replace(":/opt/policystop/bin", f":{probe_dir}"))
+            text = re.sub(r"server-template .*", f"server replica1 {server.target}", text)
             cfg = Path(tmp) / "haproxy.cfg"
             cfg.write_text(text)
             balancer = subprocess.Popen(["taskset", "-c", "0", self.args.haproxy, "-db", "-f", str(cfg)],
