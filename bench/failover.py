@@ -134,9 +134,8 @@ def stream_robot(client: StopCheckClient, detector: str, episode_id: str, robot:
 
 def run_pass(client: StopCheckClient, detector: str, episodes: list[Episode], tag: str,
              period_s: float, reconnect_timeout_s: float, fault: Callable[[], None] | None = None,
-             fault_after_s: float = 0.0) -> tuple[list[RobotRun], float | None]:
-    """All robots at once; `fault` runs `fault_after_s` into the pass. Returns the records and
-    when (monotonic) the fault ran."""
+             fault_after_s: float = 0.0) -> list[RobotRun]:
+    """All robots at once; `fault` runs `fault_after_s` into the pass."""
     records = [RobotRun(r) for r in range(len(episodes))]
     killed = threading.Event() if fault is not None else None
     threads = [threading.Thread(target=stream_robot, daemon=True, name=f"robot-{r}",
@@ -145,18 +144,16 @@ def run_pass(client: StopCheckClient, detector: str, episodes: list[Episode], ta
                for r in range(len(episodes))]
     for thread in threads:
         thread.start()
-    fault_at = None
     if fault is not None:
         time.sleep(fault_after_s)
         # Which replica each robot is on, before anything breaks.
         for record in records:
             record.replica_at_kill = record.replicas[-1] if record.replicas else None
         killed.set()
-        fault_at = time.monotonic()
         fault()
     for thread in threads:
         thread.join()
-    return records, fault_at
+    return records
 
 
 def command(text: str) -> Callable[[], None]:
@@ -239,11 +236,11 @@ def drill(target: str, victim: str, kill: Callable[[], None], restart: Callable[
         info = infos[0]
         steps = min(steps, info.max_horizon)
         episodes = make_episodes(robots, steps, info.obs_dim, info.act_dim, info.plan_steps, seed)
-        reference, _ = run_pass(client, info.name, episodes, f"reference-{seed}", 0.0,
+        reference = run_pass(client, info.name, episodes, f"reference-{seed}", 0.0,
                                 reconnect_timeout_s)
         ref_problems = [f"robot {r.robot}: {p}" for r in reference
                         for p in (r.errors + r.rejected + [f"failed closed: {f}" for f in r.fail_closed])]
-        records, fault_at = run_pass(client, info.name, episodes, f"drill-{seed}", 1.0 / hz,
+        records = run_pass(client, info.name, episodes, f"drill-{seed}", 1.0 / hz,
                                      reconnect_timeout_s, kill, kill_after_s)
         problems = {r.robot: check_robot(reference[r.robot], r, steps, victim) for r in records}
         on_victim = [r.robot for r in records if r.replica_at_kill == victim]

@@ -127,6 +127,11 @@ impl Default for LimitsConfig {
     }
 }
 
+/// A replica name fit for the `policystop-replica` header: 1 to 128 visible ASCII characters.
+fn is_header_safe(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 128 && name.bytes().all(|b| b.is_ascii_graphic())
+}
+
 fn millis(ms: u64) -> Option<Duration> {
     (ms > 0).then(|| Duration::from_millis(ms))
 }
@@ -401,10 +406,8 @@ impl Config {
             (None, None) if self.tls.client_ca.is_some() => return Err(ConfigError::ClientCaWithoutTls),
             _ => {}
         }
-        if let Some(id) = &self.replica_id {
-            if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
-                return Err(ConfigError::ReplicaId(id.clone()));
-            }
+        if let Some(id) = self.replica_id.as_ref().filter(|id| !is_header_safe(id)) {
+            return Err(ConfigError::ReplicaId(id.clone()));
         }
         Ok(())
     }
@@ -416,7 +419,7 @@ impl Config {
             std::fs::read_to_string("/proc/sys/kernel/hostname")
                 .ok()
                 .map(|h| h.trim().to_owned())
-                .filter(|h| !h.is_empty() && h.len() <= 128 && h.bytes().all(|b| b.is_ascii_graphic()))
+                .filter(|h| is_header_safe(h))
                 .unwrap_or_else(|| "unnamed".into())
         })
     }

@@ -50,6 +50,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
     let health = Health::new(reporter);
     health.set_overall(ServingStatus::NotServing).await;
 
+    let replica = config.replica_name();
     let token = CancellationToken::new();
     let state = Arc::new(ServiceState {
         detectors: OnceLock::new(),
@@ -57,7 +58,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
         sessions: SessionTable::new(config.sessions.max_sessions),
         session_config: config.sessions.clone(),
         shutdown: token.clone(),
-        replica: config.replica_name().parse().context("replica name as a header value")?,
+        replica: replica.parse().context("replica name as a header value")?,
     });
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
@@ -72,7 +73,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()> + Send + 'st
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
 
-    info!(addr = %local, %device, replica = %config.replica_name(), "gRPC listening; loading bundles");
+    info!(addr = %local, %device, %replica, "gRPC listening; loading bundles");
     tokio::spawn(load_detectors(config.models_dir.clone(), device, Arc::clone(&state), health.clone()));
 
     let drain = {
