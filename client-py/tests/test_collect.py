@@ -43,3 +43,25 @@ def test_sim_benchmark_reports_the_limits_the_rollout_labels_use():
         assert list(exceeded) == exceeded_limits(infos)
         verdicts[seed] = exceeded
     assert verdicts == {0: (), 17: ("force_head",)}
+
+
+def test_a_plain_replay_buffer_stands_for_the_collected_demonstrations(tmp_path, capsys):
+    """The benchmark's collect stage on the study's replay buffer: used as it is, never written."""
+    import pytest
+    from replay_buffers import random_episodes, write_replay_buffer
+
+    out = tmp_path / "demos.zarr"
+    write_replay_buffer(out, *random_episodes(0, [20, 30, 40], obs_dim=25, act_dim=7))
+    files = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    report = collect("feeding", 3, out, workers=1, progress=False)
+    assert (report.kept, report.attempted) == (3, 0)
+    assert "treated as successful demonstrations (seed -1: not recorded); nothing collected" \
+        in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == files
+    # more than it holds cannot be topped up from a seed; other dimensions are another task's
+    with pytest.raises(ValueError, match="cannot be topped up"):
+        collect("feeding", 4, out, workers=1, progress=False)
+    other = write_replay_buffer(tmp_path / "other.zarr",
+                                *random_episodes(1, [20, 30], obs_dim=24, act_dim=7))
+    with pytest.raises(ValueError, match="states of 24 .* but feeding has 25 and 7"):
+        collect("feeding", 2, other, workers=1, progress=False)

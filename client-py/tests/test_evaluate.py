@@ -128,3 +128,110 @@ def test_the_benchmark_summary_states_the_time_matched_numbers_and_the_verdict()
     assert f"| d | 0.90 | 0.90 | 0.90 | {matched} | 1 of 2 |  |  |" in text
     assert "| elapsed steps (baseline) |" in text and "| 0.50 / 0.50 / " in text
     assert "time-matched, label `failure`: d at none." in text
+
+
+class ScoringClient:
+    """Stands in for the server: each detector's score is its prefix's step count over 50 plus
+    the episode's seed, the calibrated threshold 1.0 throughout."""
+
+    def __init__(self, kind):
+        self.kind = kind
+        self.scored = 0
+
+    def get_detector(self, name, timeout_s=None):
+        from policystop.client import DetectorInfo
+        from policystop.client.values import CalibrationInfo
+
+        calibration = CalibrationInfo("functional_conformal", 0.05, 50, "demonstrations",
+                                      (1.0,) * 200, 25)
+        return DetectorInfo(name, self.kind, 3, 2, 200, "running_max", calibration, "ab",
+                            "2.13.0", 1)
+
+    def score_episodes(self, detector, episodes, timeout_s=None):
+        from policystop.client.values import EpisodeScores
+
+        results = []
+        for obs, act, plan in episodes:
+            scores = np.arange(1, len(obs) + 1) / 50 + 0.01 * self.scored
+            stop = np.flatnonzero(scores > 1.0)
+            results.append(EpisodeScores(str(self.scored), scores.astype(np.float32),
+                                         int(stop[0]) if len(stop) else None))
+            self.scored += 1
+        return results
+
+
+def test_a_one_class_test_set_says_so_and_claims_no_agreement(tmp_path):
+    from dataclasses import asdict
+
+    from policystop.benchmark.reports import summary_markdown
+    from policystop.evaluate import evaluate, summary
+    from policystop.paper_reference import write_comparison
+
+    test = tmp_path / "all_failed.zarr"
+    with EpisodeWriter(test) as writer:  # every rollout a failure, none unsafe
+        for seed, length in enumerate([30, 45, 60, 80, 120, 200]):
+            writer.append({**rollout(seed, length, False, progress=np.linspace(0, 0.5, length)),
+                           "unsafe": False})
+    out = tmp_path / "report"
+    evaluation = evaluate(ScoringClient("mlp_ensemble"), ["feeding-mlp_ensemble"], test, out,
+                          plots=False)
+    assert evaluation.label_counts == {"failure": 6, "unsafe": 0}
+    assert all(v is None for r in evaluation.results for v in r.auroc + r.fpr_at_tpr95)
+    assert all(m.auroc is None for r in evaluation.results for m in r.time_matched)
+    assert evaluation.verdicts == []
+
+    text = (out / "evaluation.md").read_text()
+    assert "**One class**: for label `failure` the test set has 6 failures and 0 successes" in text
+    assert "**One class**: for label `unsafe` the test set has 0 unsafe and 6 safe" in text
+    assert "Undefined at every milestone: the test set has 6 failures and 0 successes" in text
+    assert "sits at 0.5" not in text and "Beyond sampling error" not in text
+    assert "CI: DeLong" not in text
+    # no safe success to stop under `failure`, no positive to catch under `unsafe`: no rates
+    assert "| – of 0 |" in text and "| 0.00 of 0 |" not in text
+
+    comparison = write_comparison(evaluation, "feeding", out)
+    assert comparison.one_class and (comparison.n_failures, comparison.n_successes) == (6, 0)
+    assert [t.met for t in comparison.targets] == [None]
+    paper_text = (out / "paper_comparison.md").read_text()
+    assert "The test set has one class: 6 failures, 0 successes." in paper_text
+    assert "None can be told: the test set has one class (6 failures, 0 successes)." in paper_text
+    assert "within 0.10" not in paper_text
+
+    lines = summary_markdown({"preset": "smoke", "tasks": ["feeding"], "seed": 0,
+                              "seeds": {"test": [0, 5], "calibration": "20 %"},
+                              "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
+                              "seconds": 1.0, "results": {"feeding": {
+                                  "evaluation": summary(evaluation), "deployment": [],
+                                  "paper_comparison": asdict(comparison)}}})
+    assert "**One class** (label `failure`): 6 failures, 0 successes" in lines
+    assert "Beats both baselines" not in lines
+
+
+def test_a_two_class_test_set_gets_no_one_class_note(tmp_path):
+    from policystop.evaluate import evaluate
+
+    test = tmp_path / "mixed.zarr"
+    with EpisodeWriter(test) as writer:
+        for seed, length in enumerate([30, 45, 60, 80, 120, 200]):
+            writer.append({**rollout(seed, length, seed % 2 == 0,
+                                     head_force=np.full(length, 11.0 if seed == 1 else 0.0)),
+                           "unsafe": seed == 1})
+    evaluation = evaluate(ScoringClient("mlp_ensemble"), ["feeding-mlp_ensemble"], test,
+                          tmp_path / "report", plots=False)
+    assert evaluation.label_counts == {"failure": 3, "unsafe": 1}
+    assert evaluation.results[0].auroc[0] is not None
+    text = (tmp_path / "report" / "evaluation.md").read_text()
+    assert "One class" not in text and "sits at 0.5" in text
+
+
+def test_evaluating_on_a_plain_replay_buffer_is_refused(tmp_path):
+    from replay_buffers import random_episodes, write_replay_buffer
+
+    from policystop.evaluate import evaluate
+
+    states, actions = random_episodes(3, [20, 30], obs_dim=3, act_dim=2)
+    test = write_replay_buffer(tmp_path / "study.zarr", states, actions)
+    with pytest.raises(ValueError, match="treated as successful demonstrations.*a test set "
+                                         "cannot be: evaluation needs the rollouts' own labels"):
+        evaluate(ScoringClient("mlp_ensemble"), ["d"], test, tmp_path / "report", plots=False)
+    assert not (tmp_path / "report").exists()

@@ -1,5 +1,7 @@
 """The paper comparison: the targets' verdicts follow our numbers, differences are listed."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -58,7 +60,24 @@ def test_undefined_metrics_give_an_undefined_verdict(tmp_path):
     assert [t.met for t in comparison.targets] == [None, None]
     text = (tmp_path / "paper_comparison.md").read_text()
     assert "undefined" in text and "| wm_mvt_flow (WM MVT-Flow) | – / 0.74 | – / 0.78 |" in text
-    assert (tmp_path / "paper_comparison.json").exists()
+    # no AUROC at all is no agreement with the paper's: the report says why
+    assert "The test set has one class: 0 failures, 200 successes." in text
+    assert "None can be told: the test set has one class (0 failures, 200 successes)." in text
+    assert "within 0.10" not in text
+    saved = json.loads((tmp_path / "paper_comparison.json").read_text())
+    assert (saved["n_failures"], saved["n_successes"], saved["n_compared"]) == (0, 200, 0)
+
+
+def test_only_defined_aurocs_can_agree_with_the_papers():
+    paper = {k: list(v[0]) for k, v in PAPER_TABLES["feeding"].items()}
+    evaluation = evaluation_with(paper)
+    agreed = comparison_markdown(evaluation, compare(evaluation, "feeding"))
+    assert "None: every AUROC is within 0.10 of the paper's." in agreed
+    assert "one class" not in agreed
+    # both classes there, but none of the paper's methods evaluated: nothing compared either
+    nothing = evaluation_with({"envelope": [0.6] * 6})
+    text = comparison_markdown(nothing, compare(nothing, "feeding"))
+    assert "within 0.10" not in text and "no AUROC of ours is defined" in text
 
 
 def test_unknown_task_is_refused():

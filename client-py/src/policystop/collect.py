@@ -8,11 +8,17 @@ results come back in seed order, so the store's content does not depend on the w
 Only successful episodes are kept, each with its seed. The single writing process commits every
 few episodes (policystop.data), so an interrupted run leaves a valid store; running the same
 command again resumes after the last stored seed.
+
+A plain diffusion-policy replay buffer already at `out` (the study's demonstrations: no meta/seed
+or meta/success, `EpisodeStore.is_plain_replay_buffer`) is used as it is when it holds at least
+`episodes` episodes, and left untouched; with fewer it is refused, since episodes without seeds
+cannot be topped up from a seed onwards.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from policystop.data import Episode, EpisodeStore, EpisodeWriter
+from policystop.data.store import UNKNOWN_SEED
 from policystop.envs.registry import TASKS, make_env
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.progress import progress_bar
@@ -64,11 +71,30 @@ def _resume_point(out: Path, task: str, seed_start: int) -> tuple[int, int]:
     return len(store), max(seed_start, int(store.meta("seed").max()) + 1)
 
 
+def _use_replay_buffer(store: EpisodeStore, task: str, episodes: int) -> CollectReport:
+    """The study's demonstrations in place of collected ones (see the module docstring)."""
+    if len(store) < episodes:
+        raise ValueError(f"{store.describe()}; {episodes} are asked for, and a replay buffer "
+                         "without seeds cannot be topped up: collect into another store")
+    env = make_env(task)
+    obs_dim = env.obs_dim
+    env.close()
+    first = store[0]
+    if first.state.shape[1] != obs_dim or first.action.shape[1] != 7:
+        raise ValueError(f"{store.path}: states of {first.state.shape[1]} and actions of "
+                         f"{first.action.shape[1]} values, but {task} has {obs_dim} and 7")
+    print(f"collect {task}: {store.describe()}; nothing collected", file=sys.stderr, flush=True)
+    return CollectReport(task=task, kept=len(store), attempted=0, seconds=0.0,
+                         next_seed=UNKNOWN_SEED)
+
+
 def collect(task: str, episodes: int, out: str | Path, seed_start: int = 0, workers: int = 2,
             max_seeds: int | None = None, progress: bool = True) -> CollectReport:
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}")
     out = Path(out)
+    if out.exists() and (existing := EpisodeStore(out)).is_plain_replay_buffer:
+        return _use_replay_buffer(existing, task, episodes)
     kept, seed = _resume_point(out, task, seed_start)
     max_seeds = max_seeds if max_seeds is not None else 3 * episodes
     env = make_env(task)

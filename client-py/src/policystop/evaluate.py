@@ -272,6 +272,10 @@ def deployed_view(info: DetectorInfo, labels: np.ndarray, normal: np.ndarray,
 def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str | Path,
              out_dir: str | Path, plots: bool = True) -> Evaluation:
     store = EpisodeStore(test_path)
+    if store.is_plain_replay_buffer:
+        # its successes would be the reader's assumption, not the rollouts' outcomes
+        raise ValueError(f"{store.describe()}, which a test set cannot be: evaluation needs the "
+                         "rollouts' own labels (meta/seed, meta/success, meta/failure)")
     labels = {name: np.asarray(store.meta(name), dtype=bool) for name in LABELS
               if name in store.meta_keys}
     if "failure" not in labels:
@@ -324,6 +328,28 @@ def evaluate(client: StopCheckClient, detectors: Sequence[str], test_path: str |
 
 # -- reports ---------------------------------------------------------------------------------
 
+# What a label's two classes are called in the reports.
+CLASS_NAMES = {"failure": ("failures", "successes"), "unsafe": ("unsafe", "safe")}
+
+
+def one_class_counts(evaluation: Evaluation, label: str) -> tuple[int, int] | None:
+    """(positives, negatives) of `label` where the test set holds only one of its classes (so its
+    AUROC, FPR@TPR95 and verdicts are undefined); None where both are there."""
+    if label not in evaluation.label_counts:
+        return None
+    positives = int(evaluation.label_counts[label])
+    negatives = evaluation.n_episodes - positives
+    return (positives, negatives) if positives == 0 or negatives == 0 else None
+
+
+def one_class_note(label: str, counts: tuple[int, int]) -> str:
+    positive, negative = CLASS_NAMES.get(label, ("positive", "negative"))
+    return (f"**One class**: for label `{label}` the test set has {counts[0]} {positive} and "
+            f"{counts[1]} {negative}, so AUROC and FPR@TPR95 (and their intervals, the "
+            "time-matched AUROC and the verdicts) are undefined: these episodes cannot tell "
+            "how well any method separates the two.")
+
+
 def _fmt(value: float | None, digits: int = 2) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
@@ -343,8 +369,11 @@ def markdown(evaluation: Evaluation) -> str:
         rows = [r for r in evaluation.results if r.label == label]
         if not rows:
             continue
-        lines += [f"## Label `{label}`: AUROC and FPR@TPR95 on prefixes", "",
-                  "| Method | Metric | " + " | ".join(percents) + " |",
+        lines += [f"## Label `{label}`: AUROC and FPR@TPR95 on prefixes", ""]
+        single = one_class_counts(evaluation, label)
+        if single is not None:
+            lines += [one_class_note(label, single), ""]
+        lines += ["| Method | Metric | " + " | ".join(percents) + " |",
                   "|---|---|" + "---|" * len(percents)]
         for r in rows:
             lines.append(f"| {r.detector} | FPR@TPR95 | " + " | ".join(map(_fmt, r.fpr_at_tpr95)) + " |")
@@ -357,7 +386,7 @@ def markdown(evaluation: Evaluation) -> str:
             lines += [f"| elapsed steps (baseline) | AUROC | " + " | ".join(map(_fmt, baseline)) + " |",
                       "", "The baseline's score is the step count: a method at or below its AUROC "
                       "separates no better than episode length does."]
-        if any(r.auroc_interval for r in rows):
+        if any(i is not None for r in rows for i in r.auroc_interval):
             lines += ["", "CI: DeLong's two-sided 95 % interval of the AUROC on these episodes."]
         lines += ["", f"### Deployed at the calibrated thresholds (label `{label}`)", "",
                   "| Method | alpha | calibration | stopped positives (TPR) | stopped safe successes "
@@ -368,8 +397,11 @@ def markdown(evaluation: Evaluation) -> str:
                 lines.append(f"| {r.detector} | uncalibrated | | | | | |")
                 continue
             conformal = f" ({d.n_conformal} conformal)" if d.n_conformal else ""
+            # a rate of no episodes is none
+            tpr = _fmt(d.tpr) if d.n_positive else "–"
+            false_stops = _fmt(d.false_stop_rate) if d.n_normal else "–"
             lines.append(f"| {r.detector} | {d.alpha:g} | {d.n_calibration} {d.calibration_source}{conformal} "
-                         f"| {_fmt(d.tpr)} of {d.n_positive} | {_fmt(d.false_stop_rate)} of "
+                         f"| {tpr} of {d.n_positive} | {false_stops} of "
                          f"{d.n_normal} | {_fmt(d.false_stop_bound)} | {_fmt(d.mean_detection_step, 1)} |")
         lines += ["", BOUND_NOTE if label == "failure" else
                   "Safe successes and bound: as under `failure`.", ""]
@@ -403,9 +435,15 @@ def time_matched_markdown(evaluation: Evaluation, label: str, rows: list[Detecto
                      + " | ".join(_fmt(m.auroc) for m in clock) + " |")
         lines.append("| still running | positives / negatives | "
                      + " | ".join(f"{m.n_positive} / {m.n_negative}" for m in clock) + " |")
-    lines += ["", "Each milestone compares only the episodes still running there, each scored at "
-              "that step: no final score is carried forward, so the step count is a constant "
-              "among them and sits at 0.5.", ""]
+    single = one_class_counts(evaluation, label)
+    if single is None:
+        lines += ["", "Each milestone compares only the episodes still running there, each scored "
+                  "at that step: no final score is carried forward, so the step count is a "
+                  "constant among them and sits at 0.5.", ""]
+    else:
+        positive, negative = CLASS_NAMES.get(label, ("positive", "negative"))
+        lines += ["", f"Undefined at every milestone: the test set has {single[0]} {positive} "
+                  f"and {single[1]} {negative} (one class); no verdict is drawn.", ""]
     verdicts = [v for v in evaluation.verdicts if v.label == label]
     if verdicts:
         lines += [f"Beyond sampling error (paired DeLong on the time-matched AUROC, 95 %), label "

@@ -111,6 +111,16 @@ class Comparison:
     targets: list[Target]
     # (kind, prefix, ours, paper) where |ours - paper| >= DIFFERENCE
     differences: list[tuple[str, str, float, float]]
+    # The test set's failures and successes; with only one of the two (`one_class`) every AUROC
+    # and FPR is undefined, and nothing is compared with the paper's.
+    n_failures: int
+    n_successes: int
+    # our AUROCs set beside one of the paper's (defined, of a kind in its table)
+    n_compared: int
+
+    @property
+    def one_class(self) -> bool:
+        return self.n_failures == 0 or self.n_successes == 0
 
 
 def _failure_metric(evaluation: Evaluation, metric: str) -> dict[str, list[float | None]]:
@@ -190,14 +200,22 @@ def compare(evaluation: Evaluation, task: str) -> Comparison:
     targets += [_beyond_paper_target(kind, values, paper) for kind, values in ours.items()
                 if kind not in paper and kind not in NOT_DETECTOR_KINDS]
 
-    differences = [(kind, prefix, value, paper[kind][i])
-                   for kind, values in ours.items() if kind in paper
-                   for i, (prefix, value) in enumerate(zip(PREFIXES, values))
-                   if value is not None and abs(value - paper[kind][i]) >= DIFFERENCE]
+    compared = [(kind, prefix, value, paper[kind][i])
+                for kind, values in ours.items() if kind in paper
+                for i, (prefix, value) in enumerate(zip(PREFIXES, values)) if value is not None]
+    differences = [c for c in compared if abs(c[2] - c[3]) >= DIFFERENCE]
     n_fail = evaluation.label_counts["failure"]
     return Comparison(task=task, test_success=1.0 - n_fail / evaluation.n_episodes,
                       paper_test_success=PAPER_POLICY_SUCCESS[task], targets=targets,
-                      differences=differences)
+                      differences=differences, n_failures=n_fail,
+                      n_successes=evaluation.n_episodes - n_fail, n_compared=len(compared))
+
+
+def one_class_sentence(comparison: Comparison) -> str:
+    return (f"The test set has one class: {comparison.n_failures} failures, "
+            f"{comparison.n_successes} successes. AUROC and FPR@TPR95 are undefined at every "
+            "prefix, so there is nothing to set beside the paper's numbers and no target can be "
+            "judged.")
 
 
 def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
@@ -207,6 +225,8 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
              f"{100 * comparison.test_success:.1f} %; the study's policy: "
              f"{100 * comparison.paper_test_success:.1f} %. A different success rate is a different "
              "test set: fewer failures make each one weigh more in AUROC."]
+    if comparison.one_class:
+        lines += ["", f"**{one_class_sentence(comparison)}**"]
     fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
     paper_fmt = lambda v: f"{v:.3f}" if v < 0.01 else f"{v:.2f}"  # the paper prints 0.001  # noqa: E731
     for title, metric, column in (("AUROC", "auroc", 0), ("FPR@TPR95", "fpr_at_tpr95", 1)):
@@ -235,6 +255,12 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
     if comparison.differences:
         lines += ["| method | prefix | ours | paper |", "|---|---|---|---|"]
         lines += [f"| {k} | {p} | {o:.2f} | {q:.2f} |" for k, p, o, q in comparison.differences]
+    elif comparison.one_class:
+        lines.append(f"None can be told: the test set has one class ({comparison.n_failures} "
+                     f"failures, {comparison.n_successes} successes).")
+    elif not comparison.n_compared:
+        lines.append("None can be told: no AUROC of ours is defined for a method of the paper's "
+                     "table.")
     else:
         lines.append("None: every AUROC is within "
                      f"{DIFFERENCE:.2f} of the paper's.")

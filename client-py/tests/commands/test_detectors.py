@@ -5,11 +5,13 @@ import json
 
 import numpy as np
 import pytest
+from replay_buffers import write_replay_buffer
 from synthetic_episodes import episodes
 
 from policystop.bundle import load_bundle, read_manifest
-from policystop.data import Episode, EpisodeWriter
-from policystop.commands.detectors import register
+from policystop.data import Episode, EpisodeWriter, StoreError
+from policystop.commands.detectors import data_sha256, register
+from policystop.detectors import Trajectory
 
 
 def write_store(path, trajectories, success, unsafe=None):
@@ -134,3 +136,46 @@ def test_rollouts_teach_only_the_kinds_that_learn_dynamics(tmp_path, capsys):
     assert forecast.plan_steps == 8
     assert len(forecast.training["dynamics_sha256"]) == 64
     assert "n_dynamics_rollouts" not in envelope.training and "dynamics" not in envelope.training
+
+
+def test_train_and_calibrate_on_the_studys_plain_replay_buffer(tmp_path, capsys):
+    """data/state, data/action, meta/episode_ends and nothing else: every episode a successful
+    demonstration, said on stderr and in the bundle's provenance."""
+    trajectories = episodes(seed=24, n=20)
+    demos = write_replay_buffer(tmp_path / "study.zarr", [e.obs for e in trajectories],
+                                [e.act for e in trajectories])
+    models = tmp_path / "models"
+    assert run(["train-detectors", "--data", str(demos), "--kinds", "envelope",
+                "--out", str(models), "--seed", "0", "--epochs-scale", "0.01"]) == 0
+    captured = capsys.readouterr()
+    assert "plain replay buffer" in captured.err
+    assert "its 20 episodes are treated as successful demonstrations" in captured.err
+    (printed,) = [json.loads(line) for line in captured.out.splitlines()]
+    assert printed["kind"] == "envelope"
+    training = read_manifest(models / "envelope").training
+    assert training["data_kind"] == "replay_buffer"
+    # all 20 episodes, in the store's order, as float32 rows: none dropped as a non-success
+    assert training["data_sha256"] == data_sha256(
+        [Trajectory(e.obs.astype(np.float32), e.act.astype(np.float32)) for e in trajectories])
+    assert training["n_val"] == 2
+
+    # demonstrations calibrate; as rollouts their successes would be an assumption
+    with pytest.raises(SystemExit, match="rollouts need their own success labels"):
+        run(["calibrate", "--bundles", str(models), "--episodes", str(demos),
+             "--source", "rollouts", "--alpha", "0.2"])
+    assert read_manifest(models / "envelope").calibration is None
+    assert run(["calibrate", "--bundles", str(models), "--episodes", str(demos),
+                "--source", "demonstrations", "--alpha", "0.2"]) == 0
+    calibration = read_manifest(models / "envelope").calibration
+    assert (calibration.source, calibration.n_episodes) == ("demonstrations", 20)
+
+
+def test_train_detectors_refuses_a_replay_buffer_with_half_its_labels(tmp_path):
+    trajectories = episodes(seed=25, n=4)
+    demos = write_replay_buffer(tmp_path / "half.zarr", [e.obs for e in trajectories],
+                                [e.act for e in trajectories],
+                                meta={"seed": np.arange(4)})
+    with pytest.raises(StoreError, match="has meta/seed but no meta/success"):
+        run(["train-detectors", "--data", str(demos), "--kinds", "envelope",
+             "--out", str(tmp_path / "models")])
+    assert not (tmp_path / "models").exists()

@@ -2,7 +2,10 @@ import numpy as np
 import pytest
 import zarr
 
+from replay_buffers import random_episodes, write_replay_buffer
+
 from policystop.data import Episode, EpisodeStore, EpisodeWriter, StoreError, repair
+from policystop.data.store import UNKNOWN_SEED
 
 
 def make_episode(seed, length, with_info=False):
@@ -85,3 +88,77 @@ def test_mode_w_replaces_an_existing_store(tmp_path):
     store = EpisodeStore(path)
     assert store.meta("seed").tolist() == [5]
     assert not [p for p in tmp_path.iterdir() if p.name != "s.zarr"]  # no staging left
+
+
+def test_a_plain_replay_buffer_reads_as_successful_demonstrations(tmp_path):
+    path = tmp_path / "study.zarr"
+    states, actions = random_episodes(0, [3, 4, 5])
+    write_replay_buffer(path, states, actions)
+    before = sorted(str(p.relative_to(path)) for p in path.rglob("*"))
+    store = EpisodeStore(path)
+    assert store.is_plain_replay_buffer
+    assert len(store) == 3 and store.n_steps == 12
+    assert store.synthesized_meta == ("length", "seed", "success")
+    assert store.meta("success").dtype == np.bool_ and store.meta("success").tolist() == [True] * 3
+    assert store.meta("seed").tolist() == [UNKNOWN_SEED] * 3 == [-1] * 3
+    assert store.meta("length").tolist() == [3, 4, 5]
+    episode = store[1]
+    assert episode.meta == {"seed": -1, "success": True}
+    np.testing.assert_allclose(episode.state, states[1].astype(np.float32))
+    np.testing.assert_allclose(episode.action, actions[1].astype(np.float32))
+    assert "its 3 episodes are treated as successful demonstrations" in store.describe()
+    # labelled episodes are not appended to it, and the refusal writes nothing
+    with pytest.raises(StoreError, match="plain replay buffer"):
+        EpisodeWriter(path)
+    assert sorted(str(p.relative_to(path)) for p in path.rglob("*")) == before
+    assert "policystop_committed_episodes" not in zarr.open_group(str(path), mode="r").attrs
+
+
+def test_a_labelled_store_is_no_replay_buffer(tmp_path):
+    path = tmp_path / "labelled.zarr"
+    with EpisodeWriter(path) as writer:
+        writer.append(make_episode(0, 3))
+    store = EpisodeStore(path)
+    assert not store.is_plain_replay_buffer and store.synthesized_meta == ()
+    assert store.meta("seed").tolist() == [0] and "labelled" in store.describe()
+    # an empty store has no labels yet, and nothing to treat as a demonstration
+    EpisodeWriter(tmp_path / "empty.zarr").close()
+    empty = EpisodeStore(tmp_path / "empty.zarr")
+    assert len(empty) == 0 and not empty.is_plain_replay_buffer
+
+
+MALFORMED = {
+    "seed without success": (dict(meta={"seed": np.arange(3)}),
+                             "has meta/seed but no meta/success"),
+    "success without seed": (dict(meta={"success": np.ones(3, bool)}),
+                             "has meta/success but no meta/seed"),
+    "labels but neither seed nor success": (dict(meta={"failure": np.zeros(3, bool)}),
+                                            r"per-episode \['failure'\] but neither"),
+    "an episode of no steps": (dict(episode_ends=[3, 3, 12]), "must increase strictly"),
+    "decreasing ends": (dict(episode_ends=[7, 3, 12]), "must increase strictly"),
+    "ends short of the data": (dict(episode_ends=[3, 7, 10]),
+                               "data/action has 12 rows, but meta/episode_ends gives 10"),
+    "ends beyond the data": (dict(episode_ends=[3, 7, 14]),
+                             "data/action has 12 rows, but meta/episode_ends gives 14"),
+    "a per-episode array of the wrong length": (
+        dict(meta={"seed": np.arange(2), "success": np.ones(2, bool)}),
+        "meta/seed has 2 rows, but meta/episode_ends gives 3"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_a_malformed_replay_buffer_is_refused(tmp_path, case):
+    overrides, message = MALFORMED[case]
+    states, actions = random_episodes(1, [3, 4, 5])
+    path = write_replay_buffer(tmp_path / "bad.zarr", states, actions, **overrides)
+    with pytest.raises(StoreError, match=message):
+        EpisodeStore(path)
+
+
+def test_a_replay_buffer_without_actions_is_refused(tmp_path):
+    states, actions = random_episodes(2, [3, 4])
+    path = write_replay_buffer(tmp_path / "bad.zarr", states, actions)
+    root = zarr.open_group(str(path), mode="r+")
+    del root["data/action"]
+    with pytest.raises(StoreError, match="has no data/action"):
+        EpisodeStore(path)

@@ -102,7 +102,10 @@ def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, 
     from policystop.policy.labels import is_normal
 
     preset, seed = config.preset, config.seed
-    demos = [Trajectory.of(e) for e in EpisodeStore(paths.demos)]
+    store = EpisodeStore(paths.demos)
+    if store.is_plain_replay_buffer:
+        log(f"{paths.task}: {store.describe()}")
+    demos = [Trajectory.of(e) for e in store]
     if preset.calibration_source == "demonstrations":
         demos, calibration = split_train_val(demos, preset.calibration_holdout, seed + 1)
     else:
@@ -126,7 +129,10 @@ def train_detectors(paths: TaskPaths, config: BenchmarkConfig, kinds: list[str])
             dynamics = ([Trajectory.of(e) for e in EpisodeStore(paths.dynamics)]
                         if preset.dynamics_episodes and detector.learns_dynamics else [])
             detector.fit(train_set, val_set, seed=seed, dynamics=dynamics)
-            detector.export(paths.bundle(kind), training={"data": str(paths.demos), "task": paths.task})
+            data_kind = ("replay_buffer" if EpisodeStore(paths.demos).is_plain_replay_buffer
+                         else "labelled")
+            detector.export(paths.bundle(kind), training={
+                "data": str(paths.demos), "task": paths.task, "data_kind": data_kind})
             calibrate_bundle(paths.bundle(kind), calibration, preset.alpha,
                              preset.calibration_source, seed=seed)
 
@@ -234,8 +240,12 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
                                    calibrations[settings.detector]))
     write_deployment(rows, task_report)
     demonstration_figure(paths, preset.detectors, server, task_report, token)
+    demos = EpisodeStore(paths.demos)
     return {"evaluation": evaluation_summary(evaluation), "deployment": [asdict(r) for r in rows],
-            "paper_comparison": asdict(comparison)}
+            "paper_comparison": asdict(comparison),
+            "demonstrations": {"episodes": len(demos), "note": demos.describe(),
+                               "kind": "replay_buffer" if demos.is_plain_replay_buffer
+                               else "labelled"}}
 
 
 def run(config: BenchmarkConfig) -> int:

@@ -120,7 +120,10 @@ def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) ->
     preset = config.preset
     return {"preset": config.preset_name, "preset_values": asdict(preset),
             "tasks": list(config.tasks), "seed": config.seed,
-            "seeds": {"demonstrations": "0, 1, ... (successful ones kept)",
+            "seeds": {"demonstrations": "0, 1, ... (successful ones kept)" + (
+                          "; none recorded where a task's demonstrations are a plain replay buffer"
+                          if any(r.get("demonstrations", {}).get("kind") == "replay_buffer"
+                                 for r in results.values()) else ""),
                       "test": [TEST_SEED_START, TEST_SEED_START + preset.test_episodes - 1],
                       "calibration": (
                           [CALIBRATION_SEED_START,
@@ -142,9 +145,18 @@ def summary_markdown(summary: dict) -> str:
              f"{summary['seconds']:.0f} s.", ""]
     for task, result in summary["results"].items():
         ev = result["evaluation"]
-        lines += [f"## {task}", "", f"Test set: {ev['n_episodes']} rollouts, "
-                  + ", ".join(f"{k} {v}" for k, v in ev["label_counts"].items()), "",
-                  "| detector | AUROC@20% | AUROC@30% | AUROC@100% | time-matched AUROC@20/30/50% "
+        demos = result.get("demonstrations", {})
+        lines += [f"## {task}", ""]
+        if demos.get("kind") == "replay_buffer":
+            lines += [f"Demonstrations: {demos['note']}.", ""]
+        lines += [f"Test set: {ev['n_episodes']} rollouts, "
+                  + ", ".join(f"{k} {v}" for k, v in ev["label_counts"].items()), ""]
+        n_failures = ev["label_counts"].get("failure")
+        if n_failures in (0, ev["n_episodes"]):
+            lines += [f"**One class** (label `failure`): {n_failures} failures, "
+                      f"{ev['n_episodes'] - n_failures} successes, so the AUROCs below, the "
+                      "verdicts against the baselines and the paper's targets are undefined.", ""]
+        lines += ["| detector | AUROC@20% | AUROC@30% | AUROC@100% | time-matched AUROC@20/30/50% "
                   "| unsafe stopped before harm (offline) | guarded success / failure / stopped "
                   "| guarded: harm prevented "
                   f"| guarded failures stopped before step {EARLY_STOP_STEP} "

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,10 @@ from policystop.policy.labels import is_normal
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
         "train-detectors", help="train stopping detectors on demonstrations and export bundles")
-    train.add_argument("--data", required=True, help="demonstrations (replay-buffer zarr)")
+    train.add_argument("--data", required=True,
+                       help="demonstrations (replay-buffer zarr; a plain diffusion-policy replay "
+                            "buffer without meta/seed and meta/success is read as successful "
+                            "demonstrations)")
     train.add_argument("--kinds", default="all", help=f"'all' or a comma list of {','.join(KINDS)}")
     train.add_argument("--out", required=True, help="models directory; one bundle per kind")
     train.add_argument("--seed", type=int, default=0)
@@ -63,10 +67,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     calibrate.set_defaults(func=calibrate_command)
 
 
-def read_normal_episodes(path: str | Path) -> list[Trajectory]:
+def read_normal_episodes(path: str | Path, source: str = "demonstrations"
+                         ) -> tuple[list[Trajectory], str]:
     """The store's safe successes (`policy.labels.is_normal`): detectors learn normal behaviour
-    from them, and only they calibrate a false-stop bound."""
-    return [Trajectory.of(e) for e in EpisodeStore(path) if is_normal(e.meta)]
+    from them, and only they calibrate a false-stop bound. Also returns the store's kind
+    ("labelled" or "replay_buffer"): a plain replay buffer's episodes are all taken as successful
+    demonstrations (said on stderr), so it cannot stand for `source` "rollouts"."""
+    store = EpisodeStore(path)
+    if store.is_plain_replay_buffer:
+        if source != "demonstrations":
+            raise SystemExit(f"{store.describe()}; {source} need their own success labels "
+                             "(meta/seed and meta/success)")
+        print(store.describe(), file=sys.stderr, flush=True)
+    kind = "replay_buffer" if store.is_plain_replay_buffer else "labelled"
+    return [Trajectory.of(e) for e in store if is_normal(e.meta)], kind
 
 
 def data_sha256(episodes: list[Trajectory]) -> str:
@@ -88,10 +102,10 @@ def parse_kinds(text: str) -> list[str]:
 
 def train_detectors_command(args: argparse.Namespace) -> int:
     kinds = parse_kinds(args.kinds)
-    demos = read_normal_episodes(args.data)
+    demos, data_kind = read_normal_episodes(args.data)
     train, val = split_train_val(demos, args.val_fraction, args.seed)
     provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),
-                      val_fraction=args.val_fraction)
+                      val_fraction=args.val_fraction, data_kind=data_kind)
     # every rollout, whatever its outcome: they teach what a motion does, not what is normal
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     learnt_from = (dict(dynamics=str(args.dynamics), dynamics_sha256=data_sha256(dynamics))
@@ -114,7 +128,7 @@ def calibrate_command(args: argparse.Namespace) -> int:
         p.parent for p in root.glob(f"*/{MANIFEST_FILE}"))
     if not bundles:
         raise SystemExit(f"no bundles under {root}")
-    episodes = read_normal_episodes(args.episodes)
+    episodes, _ = read_normal_episodes(args.episodes, args.source)
     for bundle in bundles:
         calibration = calibrate_bundle(bundle, episodes, args.alpha, args.source,
                                        args.band_fraction, args.seed)

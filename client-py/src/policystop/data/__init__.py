@@ -14,6 +14,10 @@ Public API::
     EpisodeStore(path)                             read-only view of committed episodes
         len(store), store[i] -> Episode, iter(store)
         .episode_ends, .n_steps, .attrs, .data_keys, .meta_keys
+        .is_plain_replay_buffer -> bool            no meta/seed, meta/success: the study's layout,
+                                                   read as successful demonstrations (seed -1)
+        .synthesized_meta -> tuple[str, ...]       meta the reader filled in (length, seed, success)
+        .describe() -> str                         one line for logs: what the store is
         .data(name) -> np.ndarray [N, ...]         e.g. store.data("state")
         .meta(name) -> np.ndarray [E]              e.g. store.meta("seed")
         .episode_slice(i) -> slice

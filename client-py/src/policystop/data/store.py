@@ -14,6 +14,16 @@ Layout (docs/dataset-format.md)::
       meta/success [E]         bool, required
       meta/<key>   [E]         optional per-episode scalars (failure, unsafe, ...)
 
+A plain diffusion-policy replay buffer, as the original study's tooling writes it (`data/state`,
+`data/action`, `meta/episode_ends` and no per-episode labels: neither `meta/seed` nor
+`meta/success`), is read too: `EpisodeStore.is_plain_replay_buffer` is then True and every episode
+reads as a successful demonstration (`success` True, `seed` UNKNOWN_SEED), the fields listed in
+`EpisodeStore.synthesized_meta`. A store with one of the two labels but not the other, or with
+other per-episode labels but neither, is refused; so is one whose `episode_ends` do not increase
+or do not match its arrays' lengths. Such a buffer holds demonstrations only: a test set must
+carry its rollouts' own labels (`evaluate` refuses one), and `EpisodeWriter` does not append
+labelled episodes to it.
+
 Crash safety. zarr's DirectoryStore replaces every key (chunk or metadata file) atomically, but an
 append touches several keys. The writer therefore appends in a fixed order -- per-step arrays, then
 per-episode arrays, then `meta/episode_ends`, and last the root attribute
@@ -45,6 +55,10 @@ EPISODE_CHUNK = 4096
 # H - 1 actions it intended next (policy rollouts record it; demonstrations have none).
 PLANNED_ACTION_KEY = "planned_action"
 DEFAULT_DTYPES = {"state": np.float32, "action": np.float32, "seed": np.int64, "success": np.bool_}
+# The seed of an episode read from a plain replay buffer: its reset seed is not recorded.
+UNKNOWN_SEED = -1
+# Meta arrays a plain replay buffer may hold beside its episode ends (none of them a label).
+REPLAY_BUFFER_META = ("episode_ends", "length")
 
 
 class StoreError(ValueError):
@@ -115,19 +129,89 @@ def _committed_count(root: zarr.Group) -> int:
 
 
 class EpisodeStore:
-    """Read-only view of the committed episodes of a store."""
+    """Read-only view of the committed episodes of a store.
+
+    Checked on opening: `data/state`, `data/action` and `meta/episode_ends` exist, the episode ends
+    increase strictly (every episode has a step), and every array covers the committed episodes
+    (exactly, in a store without the commit record). See the module docstring for a plain
+    replay buffer (`is_plain_replay_buffer`).
+    """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         if not (self.path / ".zgroup").exists():
             raise StoreError(f"{self.path} is not a zarr store")
         self._root = zarr.open_group(str(self.path), mode="r")
+        for group in ("data", "meta"):
+            if group not in self._root:
+                raise StoreError(f"{self.path} has no {group}/ group: not a replay-buffer store")
+        if "episode_ends" not in self._root["meta"]:
+            raise StoreError(f"{self.path} has no meta/episode_ends")
         n_episodes = _committed_count(self._root)
-        self.episode_ends = np.asarray(self._root["meta/episode_ends"][:n_episodes], np.int64)
+        ends = self._root["meta/episode_ends"]
+        if ends.ndim != 1 or not np.issubdtype(ends.dtype, np.integer):
+            raise StoreError(f"{self.path}: meta/episode_ends must be a 1-D integer array, got "
+                             f"shape {ends.shape} {ends.dtype}")
+        if n_episodes > ends.shape[0]:
+            raise StoreError(f"{self.path} commits {n_episodes} episodes but meta/episode_ends "
+                             f"has {ends.shape[0]}")
+        self.episode_ends = np.asarray(ends[:n_episodes], np.int64)
+        steps = np.diff(self.episode_ends, prepend=0)
+        if n_episodes and steps.min() <= 0:
+            bad = int(np.argmax(steps <= 0))
+            raise StoreError(f"{self.path}: meta/episode_ends must increase strictly (every "
+                             f"episode has a step), but episode {bad} ends at "
+                             f"{int(self.episode_ends[bad])} after "
+                             f"{int(self.episode_ends[bad - 1]) if bad else 0}")
         self.n_steps = int(self.episode_ends[-1]) if n_episodes else 0
         self.data_keys = sorted(self._root["data"].array_keys())
-        self.meta_keys = sorted(self._root["meta"].array_keys())
+        stored_meta = sorted(self._root["meta"].array_keys())
+        if n_episodes:
+            for key in ("state", "action"):
+                if key not in self.data_keys:
+                    raise StoreError(f"{self.path} has no data/{key}")
+        # beyond the commit record an interrupted writer may have left rows; without one (a store
+        # written by other code) the arrays hold exactly the episodes
+        exact = COMMIT_ATTR not in self._root.attrs
+        for group, keys, rows in (("data", self.data_keys, self.n_steps),
+                                  ("meta", stored_meta, n_episodes)):
+            for key in keys:
+                length = self._root[group][key].shape[0] if self._root[group][key].ndim else 0
+                if length < rows or (exact and length != rows):
+                    what = "the steps" if group == "data" else "the episodes"
+                    raise StoreError(f"{self.path}: {group}/{key} has {length} rows, but "
+                                     f"meta/episode_ends gives {rows} ({what} of {n_episodes} "
+                                     "episodes)")
+        missing = [k for k in REQUIRED_META if k not in stored_meta]
+        if len(missing) == 1:
+            (present,) = set(REQUIRED_META) - set(missing)
+            raise StoreError(f"{self.path} has meta/{present} but no meta/{missing[0]}: a store "
+                             "carries both, or neither (a plain diffusion-policy replay buffer, "
+                             "read as successful demonstrations)")
+        labels = sorted(set(stored_meta) - set(REPLAY_BUFFER_META))
+        if missing and n_episodes and labels:
+            raise StoreError(f"{self.path} has per-episode {labels} but neither meta/seed nor "
+                             "meta/success: a plain replay buffer holds no labels, a labelled "
+                             "store needs both")
+        # Neither label (and episodes to read): the study's plain replay buffer.
+        self.is_plain_replay_buffer = bool(missing) and n_episodes > 0
+        self._synthesized: dict[str, np.ndarray] = {}
+        if "length" not in stored_meta:
+            self._synthesized["length"] = steps
+        if self.is_plain_replay_buffer:
+            self._synthesized["seed"] = np.full(n_episodes, UNKNOWN_SEED, np.int64)
+            self._synthesized["success"] = np.ones(n_episodes, np.bool_)
+        self.synthesized_meta = tuple(sorted(self._synthesized))
+        self.meta_keys = sorted([*stored_meta, *self._synthesized])
         self._cache: dict[str, np.ndarray] = {}
+
+    def describe(self) -> str:
+        """One line for logs and reports: what the store is and how its episodes are read."""
+        if self.is_plain_replay_buffer:
+            return (f"{self.path}: a plain replay buffer (meta/episode_ends, no meta/seed or "
+                    f"meta/success): its {len(self)} episodes are treated as successful "
+                    f"demonstrations (seed {UNKNOWN_SEED}: not recorded)")
+        return f"{self.path}: {len(self)} labelled episodes"
 
     @property
     def attrs(self) -> dict[str, Any]:
@@ -145,6 +229,8 @@ class EpisodeStore:
 
     def meta(self, name: str) -> np.ndarray:
         """A per-episode array [E]."""
+        if name in self._synthesized:
+            return self._synthesized[name]
         key = "meta/" + name
         if key not in self._cache:
             self._cache[key] = self._root[key][: len(self)]
@@ -212,6 +298,10 @@ class EpisodeWriter:
         self.flush_every = max(1, int(flush_every))
         if mode == "w" or not self.path.exists():
             self._create_empty()
+        elif EpisodeStore(self.path).is_plain_replay_buffer:
+            # checked before anything is written: the buffer stays as it is
+            raise StoreError(f"{self.path} is a plain replay buffer (no meta/seed or "
+                             "meta/success): labelled episodes cannot be appended to it")
         self._root = zarr.open_group(str(self.path), mode="r+")
         self._committed = _trim(self._root)
         if attrs:
