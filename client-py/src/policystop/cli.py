@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from policystop.commands import benchmark, detectors, evaluate, policy, sim
+from policystop.commands import (apply_assistive_gym_options, benchmark, detectors, evaluate,
+                                 policy, sim)
 
 # Each group registers its own subcommands, in this order in --help; each subcommand sets `func`.
 GROUPS = (sim, policy, detectors, evaluate, benchmark)
@@ -21,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    apply_assistive_gym_options(args)
     result = args.func(args)
     return int(result or 0)
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from policystop.data import Episode, EpisodeStore, EpisodeWriter
 from policystop.data.store import UNKNOWN_SEED
-from policystop.envs.registry import TASKS, make_env
+from policystop.envs.registry import env_id_of, known_tasks, make_env
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.progress import progress_bar
 
@@ -90,15 +90,15 @@ def _use_replay_buffer(store: EpisodeStore, task: str, episodes: int) -> Collect
 
 def collect(task: str, episodes: int, out: str | Path, seed_start: int = 0, workers: int = 2,
             max_seeds: int | None = None, progress: bool = True) -> CollectReport:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}")
+    if task not in known_tasks():
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(known_tasks())}")
     out = Path(out)
     if out.exists() and (existing := EpisodeStore(out)).is_plain_replay_buffer:
         return _use_replay_buffer(existing, task, episodes)
     kept, seed = _resume_point(out, task, seed_start)
     max_seeds = max_seeds if max_seeds is not None else 3 * episodes
     env = make_env(task)
-    attrs = {"task": task, "env_id": TASKS[task][0], "generator": GENERATOR,
+    attrs = {"task": task, "env_id": env_id_of(task), "generator": GENERATOR,
              "obs_dim": env.obs_dim, "act_dim": 7, "control_hz": 10,
              "max_steps": MAX_EPISODE_STEPS, "seed_start": seed_start}
     env.close()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from policystop.envs.registry import TASKS
+from policystop.envs.registry import ASSISTIVE_PREFIX, TASKS
 
 TEST_SEED_START = 100_000  # the study's test seeds 100000-100199
 CALIBRATION_SEED_START = 200_000  # disjoint from the test and demonstration seeds
@@ -76,12 +76,18 @@ class Preset:
         return self.kinds + tuple(c.name for c in self.combinations)
 
 
+def per_task(values: dict) -> dict:
+    """A per-task setting for our tasks and the fork's same-named ones ("assistive:feeding")."""
+    return {**values, **{ASSISTIVE_PREFIX + task: value for task, value in values.items()}}
+
+
 PRESETS = {
     # Every stage and every report file at the least size that runs them; the numbers mean
     # nothing (the end-to-end test runs it).
     # 9 of the 20 demonstrations calibrate: the combination's alpha/2 = 0.125 needs 7 conformal
     # episodes and 2 for the band.
-    "smoke": Preset(demos={t: 20 for t in TASKS}, policy_iters={t: 4 for t in TASKS},
+    "smoke": Preset(demos=per_task({t: 20 for t in TASKS}),
+                    policy_iters=per_task({t: 4 for t in TASKS}),
                     test_episodes=12,
                     calibration_episodes=0, detector_epochs_scale=0.02, guard_episodes=3,
                     alpha=0.25, calibration_source="demonstrations", calibration_holdout=0.45,
@@ -92,8 +98,9 @@ PRESETS = {
     # Thresholds come from the policy's own safe successes (200 calibration rollouts), as at
     # paper size: calibrated on demonstrations, which the policy's successes are not
     # exchangeable with, the guard stopped nearly every episode.
-    "small": Preset(demos={t: 250 for t in TASKS}, policy_iters={t: 2000 for t in TASKS},
-                    policy_overrides={t: {"learning_rate": 3e-4} for t in TASKS},
+    "small": Preset(demos=per_task({t: 250 for t in TASKS}),
+                    policy_iters=per_task({t: 2000 for t in TASKS}),
+                    policy_overrides=per_task({t: {"learning_rate": 3e-4} for t in TASKS}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
                     dynamics_episodes=200,
@@ -103,15 +110,15 @@ PRESETS = {
                     kinds=("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
                            "tranad", "envelope", "phase_novelty", "force_forecast")),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
-    "paper": Preset(demos={"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
-                           "arm_manipulation": 1000},
+    "paper": Preset(demos=per_task({"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
+                                    "arm_manipulation": 1000}),
                     # Bed bathing and arm manipulation need twice the iterations for a test
                     # success comparable to the study's (the README's policy results).
-                    policy_iters={"feeding": 6000, "bed_bathing": 12000, "scratch_itch": 6000,
-                                  "arm_manipulation": 12000},
+                    policy_iters=per_task({"feeding": 6000, "bed_bathing": 12000,
+                                           "scratch_itch": 6000, "arm_manipulation": 12000}),
                     # Scratch itch executes 2 planned actions per call (closer to contact
                     # feedback; the study's Feeding policy also executed 2).
-                    policy_overrides={"scratch_itch": {"n_action_steps": 2}},
+                    policy_overrides=per_task({"scratch_itch": {"n_action_steps": 2}}),
                     # Only safe successes calibrate: on Feeding 34 of 100 calibration rollouts
                     # were, short of the 38 that alpha 0.05 needs (19 conformal) and of the 41
                     # the combination's alpha/2 needs (39 conformal), hence 200.

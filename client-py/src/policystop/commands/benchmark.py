@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from policystop.benchmark.presets import PRESETS, STAGE_GROUPS, BenchmarkConfig
-from policystop.envs.registry import TASKS
+from policystop.commands import add_assistive_gym_options
+from policystop.envs.registry import TASKS, known_tasks
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -14,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("benchmark", help="the whole chain: demos to guarded rollouts and report")
     p.add_argument("--preset", choices=sorted(PRESETS), default=defaults.preset_name)
     p.add_argument("--tasks", default=",".join(defaults.tasks),
-                   help=f"'all' or a comma list of {','.join(TASKS)}")
+                   help=f"'all' (our four) or a comma list of {','.join(known_tasks())}")
     p.add_argument("--workdir", default=defaults.workdir, type=Path)
     p.add_argument("--report", default=defaults.report, type=Path)
     p.add_argument("--stages", choices=STAGE_GROUPS, default=defaults.stages)
@@ -26,6 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--guard-episodes", type=int, metavar="N",
                    help="guarded rollouts per detector on the first N test seeds (default: the "
                         "preset's; the paper preset's 200 make 1200 rollouts per task)")
+    add_assistive_gym_options(p)
     p.set_defaults(func=benchmark_command)
 
 
@@ -33,9 +35,9 @@ def benchmark_command(args: argparse.Namespace) -> int:
     from policystop.benchmark.pipeline import run
 
     tasks = list(TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
-    unknown = set(tasks) - set(TASKS)
+    unknown = set(tasks) - set(known_tasks())
     if unknown:
-        raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(TASKS)}")
+        raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(known_tasks())}")
     if args.guard_episodes is not None and args.guard_episodes < 1:
         raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
     token = Path(args.token_file).read_text().strip() if args.token_file else None

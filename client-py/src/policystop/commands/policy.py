@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 
 from policystop.data import EpisodeStore
-from policystop.envs import TASKS
+from policystop.commands import add_assistive_gym_options
+from policystop.envs import known_tasks
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.policy.benchmark import (summarize_test_set, time_controller_rollout,
                                          time_env_rollout, time_policy_call)
@@ -36,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train_parser.add_argument("--resume", action="store_true", help="continue the checkpoint at --out")
     train_parser.add_argument("--stop-after", type=int, help="end this run after N iterations (resume later)")
     train_parser.add_argument("--max-episodes", type=int, help="train on the first N demonstrations only")
-    train_parser.add_argument("--task", choices=sorted(TASKS), help="default: the store's `task` attribute")
+    train_parser.add_argument("--task", choices=known_tasks(), help="default: the store's `task` attribute")
     train_parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     train_parser.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")),
                               default=defaults.down_dims, help="UNet widths, e.g. 32,64,128")
@@ -55,8 +56,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rollout_parser.add_argument("--seed-start", type=int, default=100_000)
     rollout_parser.add_argument("--out", required=True, type=Path, help="rollout store (replay-buffer zarr)")
     rollout_parser.add_argument("--workers", type=int, default=2)
-    rollout_parser.add_argument("--task", choices=sorted(TASKS), help="default: the checkpoint's task")
+    rollout_parser.add_argument("--task", choices=known_tasks(), help="default: the checkpoint's task")
     rollout_parser.add_argument("--device", default="cpu")
+    add_assistive_gym_options(rollout_parser)
     rollout_parser.set_defaults(func=rollout_command)
 
     bench_parser = subparsers.add_parser("policy-benchmark", help="cost of the policy; outcomes of a test set")
@@ -65,6 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench_parser.add_argument("--calls", type=int, default=50)
     bench_parser.add_argument("--no-env", action="store_true", help="skip the simulated 200-step rollout")
     bench_parser.add_argument("--seed", type=int, default=0)
+    add_assistive_gym_options(bench_parser)
     bench_parser.set_defaults(func=policy_benchmark_command)
 
 

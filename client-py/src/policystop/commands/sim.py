@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from policystop.envs.registry import TASKS
+from policystop.commands import add_assistive_gym_options
+from policystop.envs.registry import TASKS, known_tasks
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    tasks = sorted(TASKS)
+    tasks = known_tasks()
     collect = subparsers.add_parser("collect", help="collect scripted demonstrations (zarr)")
     collect.add_argument("--task", required=True, choices=tasks)
     collect.add_argument("--episodes", type=int, default=250, help="successful demos to keep")
@@ -20,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--workers", type=int, default=2)
     collect.add_argument("--max-seeds", type=int, default=None,
                          help="give up after this many seeds (default 3 x episodes)")
+    add_assistive_gym_options(collect)
     collect.set_defaults(func=collect_command)
 
     render = subparsers.add_parser("render-episode",
@@ -28,15 +30,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--out", required=True, type=Path, help=".gif, or .png for a strip")
     render.add_argument("--frames", type=int, default=8, help="frames in a .png strip")
+    add_assistive_gym_options(render)
     render.set_defaults(func=render_episode_command)
 
     bench = subparsers.add_parser("sim-benchmark",
                                   help="demonstrator success, env speed, demo length, collection")
     bench.add_argument("--task", choices=tasks, action="append",
-                       help="repeatable; default all four")
+                       help="repeatable; default our four")
     bench.add_argument("--seeds", type=int, default=100)
     bench.add_argument("--seed-start", type=int, default=0)
     bench.add_argument("--workers", type=int, default=2)
+    add_assistive_gym_options(bench)
     bench.set_defaults(func=sim_benchmark_command)
 
 

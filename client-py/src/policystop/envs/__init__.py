@@ -8,13 +8,16 @@
         truncated, info); render() -> uint8 [H, W, 3] with render_mode="rgb_array";
         attributes task, obs_dim, human, robot, client; helpers tool_pose(), joint_positions()
     INFO_KEYS                                 the info keys of docs/dataset-format.md
-    policystop.envs.assistive_gym.AssistiveGymAdapter   the real AssistiveGym, when installed
+    "assistive:feeding" (and bed_bathing, scratch_itch, arm_manipulation)   the study's own tasks:
+                                              the AssistiveGym fork through AssistiveGymAdapter
+                                              (installed by the user; docs/assistive-gym.md)
 """
 
 from policystop.envs.base import INFO_KEYS, CaregivingEnv
-from policystop.envs.registry import MAX_EPISODE_STEPS, TASKS, env_class, make_env, register_all
+from policystop.envs.registry import (ASSISTIVE_TASKS, MAX_EPISODE_STEPS, TASKS, known_tasks,
+                                      make_env, register_all)
 
 register_all()
 
-__all__ = ["INFO_KEYS", "MAX_EPISODE_STEPS", "TASKS", "CaregivingEnv", "env_class", "make_env",
-           "register_all"]
+__all__ = ["ASSISTIVE_TASKS", "INFO_KEYS", "MAX_EPISODE_STEPS", "TASKS", "CaregivingEnv",
+           "known_tasks", "make_env", "register_all"]

@@ -18,12 +18,40 @@ TASKS = {
     "arm_manipulation": ("policystop/ArmManipulation-v0",
                          "policystop.envs.arm_manipulation:ArmManipulationEnv"),
 }
+# The study's own tasks, the AssistiveGym fork's Jaco envs through the adapter (installed by the
+# user; docs/assistive-gym.md): "assistive:<task>" -> gymnasium id. Their sizes (demonstrations,
+# policy iterations) follow the same-named task of ours.
+ASSISTIVE_PREFIX = "assistive:"
+ASSISTIVE_ENTRY = "policystop.envs.assistive_gym:AssistiveGymAdapter"
+ASSISTIVE_TASKS = {
+    ASSISTIVE_PREFIX + "feeding": "policystop/AssistiveGym-FeedingJaco-v1",
+    ASSISTIVE_PREFIX + "bed_bathing": "policystop/AssistiveGym-BedBathingJaco-v1",
+    ASSISTIVE_PREFIX + "scratch_itch": "policystop/AssistiveGym-ScratchItchJaco-v1",
+    ASSISTIVE_PREFIX + "arm_manipulation": "policystop/AssistiveGym-ArmManipulationJaco-v1",
+}
 
 
-def _entry(task: str) -> tuple[str, str]:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
-    return TASKS[task]
+def known_tasks() -> list[str]:
+    """Every task name a command takes: ours, then the fork's."""
+    return [*TASKS, *ASSISTIVE_TASKS]
+
+
+def base_task(task: str) -> str:
+    """The task a name is an instance of: "assistive:feeding" -> "feeding"."""
+    return task.removeprefix(ASSISTIVE_PREFIX)
+
+
+def is_assistive(task: str) -> bool:
+    return task in ASSISTIVE_TASKS
+
+
+def _entry(task: str) -> tuple[str, str, dict]:
+    """(gymnasium id, entry point, constructor arguments)."""
+    if task in TASKS:
+        return (*TASKS[task], {})
+    if task in ASSISTIVE_TASKS:
+        return ASSISTIVE_TASKS[task], ASSISTIVE_ENTRY, {"task": base_task(task)}
+    raise ValueError(f"unknown task {task!r}; known: {', '.join(known_tasks())}")
 
 
 def env_id_of(task: str) -> str:
@@ -31,19 +59,18 @@ def env_id_of(task: str) -> str:
     return _entry(task)[0]
 
 
-def env_class(task: str):
-    module, name = _entry(task)[1].split(":")
-    return getattr(importlib.import_module(module), name)
-
-
 def make_env(task: str, **kwargs):
     """The bare env (no gymnasium wrappers), e.g. make_env("feeding", render_mode="rgb_array")."""
-    return env_class(task)(**kwargs)
+    _, entry_point, arguments = _entry(task)
+    module, name = entry_point.split(":")
+    return getattr(importlib.import_module(module), name)(**arguments, **kwargs)
 
 
 def register_all() -> None:
-    """Register the four ids with gymnasium (idempotent)."""
-    for env_id, entry_point in TASKS.values():
+    """Register every task's id with gymnasium (idempotent; the fork is loaded only on make)."""
+    for task in known_tasks():
+        env_id, entry_point, arguments = _entry(task)
         if env_id not in gym.registry:
             # The env truncates at 200 steps itself; gymnasium's TimeLimit would duplicate it.
-            gym.register(id=env_id, entry_point=entry_point, disable_env_checker=True)
+            gym.register(id=env_id, entry_point=entry_point, kwargs=arguments,
+                         disable_env_checker=True)

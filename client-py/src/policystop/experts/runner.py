@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.base import INFO_KEYS, CaregivingEnv
 from policystop.experts.base import WaypointExpert
 
@@ -35,6 +36,13 @@ EXPERTS = {
 def make_expert(env: CaregivingEnv, seed: int) -> WaypointExpert:
     """The task's demonstrator (modules are imported on demand: each loads only its own env)."""
     env = env.unwrapped
+    if isinstance(env, AssistiveGymAdapter):
+        from policystop.experts.assistive import ASSISTIVE_EXPERTS
+
+        if env.task not in ASSISTIVE_EXPERTS:
+            raise ValueError(f"no scripted demonstrator for the fork's {env.task!r} yet; "
+                             f"there is one for {', '.join(ASSISTIVE_EXPERTS)}")
+        return ASSISTIVE_EXPERTS[env.task](env, seed)
     module, name = EXPERTS[env.task].split(":")
     return getattr(importlib.import_module(module), name)(env, seed)
 
