@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from policystop.envs.registry import base_task
 from policystop.metrics import auroc_interval, paired_auroc_difference
 
 if TYPE_CHECKING:  # for annotations only: a comparison needs no server client
@@ -189,10 +190,11 @@ def _beyond_paper_target(kind: str, values: list[float | None], paper: dict) -> 
 
 
 def compare(evaluation: Evaluation, task: str) -> Comparison:
-    """Our failure-label AUROCs against the paper's table for `task`, and the two targets."""
-    if task not in PAPER_TABLES:
+    """Our failure-label AUROCs against the paper's table for `task` (the fork's
+    "assistive:feeding" is set beside the paper's Feeding), and the two targets."""
+    if base_task(task) not in PAPER_TABLES:
         raise ValueError(f"the paper has no table for task {task!r}; it has {sorted(PAPER_TABLES)}")
-    paper = {kind: auroc for kind, (auroc, _) in PAPER_TABLES[task].items()}
+    paper = {kind: auroc for kind, (auroc, _) in PAPER_TABLES[base_task(task)].items()}
     ours = _failure_metric(evaluation, "auroc")
     targets = [_best_target(evaluation, ours, paper)]
     if "wm_mvt_flow" in ours and "mvt_flow" in ours:
@@ -206,7 +208,7 @@ def compare(evaluation: Evaluation, task: str) -> Comparison:
     differences = [c for c in compared if abs(c[2] - c[3]) >= DIFFERENCE]
     n_fail = evaluation.label_counts["failure"]
     return Comparison(task=task, test_success=1.0 - n_fail / evaluation.n_episodes,
-                      paper_test_success=PAPER_POLICY_SUCCESS[task], targets=targets,
+                      paper_test_success=PAPER_POLICY_SUCCESS[base_task(task)], targets=targets,
                       differences=differences, n_failures=n_fail,
                       n_successes=evaluation.n_episodes - n_fail, n_compared=len(compared))
 
@@ -219,7 +221,7 @@ def one_class_sentence(comparison: Comparison) -> str:
 
 
 def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
-    paper = PAPER_TABLES[comparison.task]
+    paper = PAPER_TABLES[base_task(comparison.task)]
     lines = [f"# {comparison.task}: our results beside the paper's (label `failure`)", "",
              f"Our test set: {evaluation.n_episodes} rollouts, unguarded success "
              f"{100 * comparison.test_success:.1f} %; the study's policy: "

@@ -16,6 +16,7 @@ from pathlib import Path
 from policystop.benchmark.presets import (CALIBRATION_SEED_START, DYNAMICS_SEED_START,
                                           TEST_SEED_START, BenchmarkConfig)
 from policystop.benchmark.stages import TaskPaths
+from policystop.envs.registry import describe_source
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.paper_reference import sampling_verdict, verdict
 
@@ -120,6 +121,7 @@ def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) ->
     preset = config.preset
     return {"preset": config.preset_name, "preset_values": asdict(preset),
             "tasks": list(config.tasks), "seed": config.seed,
+            "environments": {task: describe_source(task) for task in config.tasks},
             "seeds": {"demonstrations": "0, 1, ... (successful ones kept)" + (
                           "; none recorded where a task's demonstrations are a plain replay buffer"
                           if any(r.get("demonstrations", {}).get("kind") == "replay_buffer"
@@ -147,6 +149,8 @@ def summary_markdown(summary: dict) -> str:
         ev = result["evaluation"]
         demos = result.get("demonstrations", {})
         lines += [f"## {task}", ""]
+        if task in summary.get("environments", {}):
+            lines += [f"Environment: {summary['environments'][task]}.", ""]
         if demos.get("kind") == "replay_buffer":
             lines += [f"Demonstrations: {demos['note']}.", ""]
         lines += [f"Test set: {ev['n_episodes']} rollouts, "

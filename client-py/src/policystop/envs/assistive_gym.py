@@ -295,3 +295,31 @@ class AssistiveGymAdapter(gym.Env):
             robot.body, robot.right_end_effector, ee_position, ee_orientation,
             maxNumIterations=iterations, physicsClientId=self.env.id)
         return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
+
+
+def _shape(value):
+    """A JSON-able description of a return value's structure (types and array sizes)."""
+    if isinstance(value, tuple):
+        return ["tuple", [_shape(item) for item in value]]
+    if isinstance(value, dict):
+        return ["dict", sorted(value)]
+    if isinstance(value, np.ndarray):
+        return ["ndarray", str(value.dtype), list(value.shape)]
+    return [type(value).__name__]
+
+
+def describe_fork_interface(make: Callable[[str], object], seed: int = 0) -> dict:
+    """What the fork's four envs return, per task: the structure of `reset()` and of one
+    `step()` (types, sizes, info keys) and the action size. `scripts/assistive_gym_probe.py`
+    prints it for the fork; the tests hold the fake to it."""
+    described = {}
+    for task, name in FORK_ENVS.items():
+        env = make(name)
+        env.seed(seed)
+        reset = env.reset()
+        action = np.zeros(int(np.prod(env.action_space.shape)))
+        step = env.step(action)
+        described[task] = {"action": list(env.action_space.shape), "reset": _shape(reset),
+                           "step": _shape(step)}
+        env.disconnect()
+    return described

@@ -45,6 +45,21 @@ def is_assistive(task: str) -> bool:
     return task in ASSISTIVE_TASKS
 
 
+def describe_source(task: str) -> str:
+    """Where a task's episodes come from, for the reports."""
+    if not is_assistive(task):
+        return f"policystop's own pybullet task ({env_id_of(task)})"
+    import os
+
+    from policystop.envs.assistive_compat import COMPAT_ENV, FORK_PATH_ENV
+
+    physics = ("PyPI pybullet in the compatibility mode (emulated physics, not Zackory "
+               "Erickson's bullet3)" if os.environ.get(COMPAT_ENV) == "1" else "the installed pybullet")
+    fork = os.environ.get(FORK_PATH_ENV) or "the installed assistive_gym"
+    return (f"the AssistiveGym fork's {base_task(task)} task with the Jaco ({env_id_of(task)}, "
+            f"fork at {fork}) through policystop's adapter, on {physics}")
+
+
 def _entry(task: str) -> tuple[str, str, dict]:
     """(gymnasium id, entry point, constructor arguments)."""
     if task in TASKS:

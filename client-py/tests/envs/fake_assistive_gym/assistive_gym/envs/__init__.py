@@ -32,6 +32,7 @@ import pybullet as p
 import pybullet_data
 from gymnasium import spaces
 from gymnasium.utils import seeding
+from screeninfo import get_monitors  # noqa: F401  (imported first by the fork's env.py)
 from keras.models import load_model
 from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: F401  (the fork imports it)
 
@@ -245,7 +246,7 @@ class AssistiveEnv(gym.Env):
         info.update(self._extra_info())
         done = bool(success) or self.iteration >= 200
         tool = np.asarray(self.tool.get_base_pos_orient()[0])
-        reward = -float(np.linalg.norm(tool - self._goal()))
+        reward = -np.linalg.norm(tool - self._goal())  # a numpy float64, as the fork's
         return obs, reward, done, False, info
 
     def _extra_info(self):
@@ -319,7 +320,12 @@ class FeedingJacoEnv(AssistiveEnv):
         head, head_orientation = self.human.get_pos_orient(HEAD)
         obs = np.concatenate([spoon, orientation, spoon - self.target_pos, self._joints(), head,
                               head_orientation, [self._spoon_force()]]).ravel()
-        return obs, {"spoon_pos_real": spoon, "spoon_force_on_human": self._spoon_force()}
+        verbose = {"spoon_pos_real": spoon, "spoon_orient_real": orientation,
+                   "spoon_distance": spoon - self.target_pos,
+                   "robot_joint_angles": self._joints(), "head_pos_real": np.asarray(head),
+                   "head_orient_real": np.asarray(head_orientation),
+                   "spoon_force_on_human": self._spoon_force()}
+        return obs, verbose
 
 
 class BedBathingJacoEnv(AssistiveEnv):
