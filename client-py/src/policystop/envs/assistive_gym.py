@@ -203,8 +203,9 @@ class AssistiveGymAdapter(gym.Env):
         self.steps = 0
         self._success = False
         self._tool_offset = None  # end effector -> tool, fixed at reset
-        observation, _ = self.reset(seed=0)
-        self.obs_dim = int(observation.size)
+        # the fork sizes its observation space at construction (a reset would cost seconds)
+        size = int(np.prod(self.env.observation_space.shape))
+        self.obs_dim = size if self.observation_indices is None else len(self.observation_indices)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
 
     # ------------------------------------------------------------------ gymnasium API
@@ -310,7 +311,7 @@ def _shape(value):
 
 def describe_fork_interface(make: Callable[[str], object], seed: int = 0) -> dict:
     """What the fork's four envs return, per task: the structure of `reset()` and of one
-    `step()` (types, sizes, info keys) and the action size. `scripts/assistive_gym_probe.py`
+    `step()` (types, sizes, info keys), the action size and the declared observation size. `scripts/assistive_gym_probe.py`
     prints it for the fork; the tests hold the fake to it."""
     described = {}
     for task, name in FORK_ENVS.items():
@@ -319,7 +320,9 @@ def describe_fork_interface(make: Callable[[str], object], seed: int = 0) -> dic
         reset = env.reset()
         action = np.zeros(int(np.prod(env.action_space.shape)))
         step = env.step(action)
-        described[task] = {"action": list(env.action_space.shape), "reset": _shape(reset),
+        described[task] = {"action": list(env.action_space.shape),
+                           "observation_space": list(env.observation_space.shape),
+                           "reset": _shape(reset),
                            "step": _shape(step)}
         env.disconnect()
     return described

@@ -163,6 +163,7 @@ class Tool(Agent):
 class AssistiveEnv(gym.Env):
     task = ""
     robot_arm = "right"
+    obs_robot_len = 0
 
     def __init__(self):
         self.robot, self.human, self.tool = Robot(self.robot_arm), Human(), Tool()
@@ -172,6 +173,9 @@ class AssistiveEnv(gym.Env):
         n = len(self.robot.controllable_joint_indices)
         self.action_space = spaces.Box(-np.ones(n, np.float32), np.ones(n, np.float32),
                                        dtype=np.float32)
+        self.observation_space = spaces.Box(-1e9 * np.ones(self.obs_robot_len, np.float32),
+                                            1e9 * np.ones(self.obs_robot_len, np.float32),
+                                            dtype=np.float32)
 
     def seed(self, seed=None):
         self.np_random, seed = seeding.np_random(seed)
@@ -265,6 +269,7 @@ class AssistiveEnv(gym.Env):
 
 
 class FeedingJacoEnv(AssistiveEnv):
+    obs_robot_len = 25
     task = "feeding"
 
     def _reset_task(self):
@@ -329,6 +334,7 @@ class FeedingJacoEnv(AssistiveEnv):
 
 
 class BedBathingJacoEnv(AssistiveEnv):
+    obs_robot_len = 24
     task = "bed_bathing"
 
     def _reset_task(self):
@@ -350,6 +356,7 @@ class BedBathingJacoEnv(AssistiveEnv):
 
 
 class ScratchItchJacoEnv(AssistiveEnv):
+    obs_robot_len = 30
     task = "scratch_itch"
 
     def _reset_task(self):
@@ -374,6 +381,7 @@ class ScratchItchJacoEnv(AssistiveEnv):
 class ArmManipulationJacoEnv(AssistiveEnv):
     task = "arm_manipulation"
     robot_arm = "both"
+    obs_robot_len = 45
 
     def _distance(self):
         elbow, wrist = self._arm_points()[1:]
