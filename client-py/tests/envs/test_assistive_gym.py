@@ -307,3 +307,19 @@ def test_unknown_fork_task_and_missing_demonstrator_are_refused(monkeypatch):
     env = make_env("assistive:bed_bathing")
     with pytest.raises(ValueError, match="no scripted demonstrator"):
         make_expert(env, 0)
+
+
+def test_the_registered_id_builds_the_adapter_from_the_environment(monkeypatch):
+    """Rollouts, guarded rollouts and the demonstration figure build envs by gymnasium id, in
+    worker processes that see only the environment the CLI set."""
+    import gymnasium as gym
+
+    monkeypatch.setenv("POLICYSTOP_ASSISTIVE_GYM", str(FAKE))
+    monkeypatch.setenv("POLICYSTOP_ASSISTIVE_GYM_COMPAT", "1")
+    env = gym.make("policystop/AssistiveGym-FeedingJaco-v1", render_mode="rgb_array")
+    assert isinstance(env.unwrapped, AssistiveGymAdapter) and env.unwrapped.task == "feeding"
+    observation, _ = env.reset(seed=1)
+    frame = env.render()
+    assert observation.shape == (25,) and frame.dtype == np.uint8 and frame.shape[2] == 3
+    assert frame.std() > 0  # a picture, not a blank
+    env.close()
