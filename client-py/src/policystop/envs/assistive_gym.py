@@ -33,7 +33,7 @@ import numpy as np
 import pybullet as pb
 
 from policystop.envs.assistive_compat import COMPAT_ENV, load_fork
-from policystop.envs.base import INFO_KEYS, JOINT_LIMIT_MARGIN
+from policystop.envs.base import JOINT_LIMIT_MARGIN
 from policystop.horizon import MAX_EPISODE_STEPS
 
 # short task name -> the fork's env class (robot Jaco, static human)
