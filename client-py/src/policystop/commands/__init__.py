@@ -5,6 +5,7 @@ which translates the parsed arguments into library calls, prints, and returns th
 Only this package parses arguments.
 
     sim         collect, render-episode, sim-benchmark
+    lerobot     import-lerobot, export-lerobot
     policy      train-policy, rollout, policy-benchmark
     detectors   train-detectors, calibrate
     evaluate    evaluate

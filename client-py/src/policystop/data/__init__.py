@@ -22,6 +22,11 @@ Public API::
         .meta(name) -> np.ndarray [E]              e.g. store.meta("seed")
         .episode_slice(i) -> slice
     repair(path) -> int                            trim an interrupted store, returns its episode count
+
+LeRobot v2.x datasets in and out (`policystop.data.lerobot`, needs pyarrow)::
+
+    import_lerobot(dataset, out, mapping=LeRobotMapping(), task=None) -> EpisodeStore
+    export_lerobot(store, out, task=None) -> dict  the info.json written
 """
 
 from policystop.data.store import (PLANNED_ACTION_KEY, Episode, EpisodeStore, EpisodeWriter,
