@@ -52,10 +52,11 @@ VARIANTS = {
     # differences in the rollouts they learnt from
     + [dict(judge="envelope", plan_steps=h, error_inflation=False, rollouts=True, members=3)
        for h in (4, 8)],
-    # the first without the rollouts, to show what they teach; the last without squashed inputs
+    # the first without the rollouts, to show what they teach; then without squashed inputs; the
+    # last forecasts the rollouts' safety signals against their limits, not the observed force
     "force_forecast": [dict(rollouts=False)]
     + [dict(rollouts=True, members=m, plan_steps=h) for m, h in ((1, 8), (3, 4), (3, 8), (5, 8))]
-    + [dict(rollouts=True, squash_inputs=False)],
+    + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")],
 }
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 

@@ -79,3 +79,90 @@ def test_members_are_averaged_and_each_has_its_own_weights(demos):
     first = detector.module.model.net[0].weight
     assert first.shape[0] == 3
     assert not torch.allclose(first[0], first[1])
+
+
+def signals_of(length: int, **values: np.ndarray) -> dict[str, np.ndarray]:
+    """Every safety signal at 0 for `length` steps, except those given."""
+    signals = {name: np.zeros(length) for name in ("force_head", "force_elsewhere",
+                                                   "force_on_human", "ee_speed")}
+    signals.update(values)
+    return signals
+
+
+def test_the_safety_margin_target_is_the_largest_signal_to_limit_ratio_ahead():
+    obs = np.zeros((6, 3), np.float32)
+    obs[:, -1] = 99.0  # the observed force is not what this target reads
+    act = np.zeros((6, 2), np.float32)
+    signals = signals_of(6, force_head=np.array([0.0, 5.0, 0.0, 0.0, 0.0, 0.0]),        # /10 N
+                         force_on_human=np.array([0.0, 0.0, 0.0, 100.0, 0.0, 0.0]),  # /50 N
+                         ee_speed=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.5]))          # /1 m/s
+    _, target = forecast_samples([Trajectory(obs, act, None, signals)], plan_steps=2,
+                                 force_feature=-1, target="safety_margin")
+    # step t looks at the signals after its own action and the next one: t, t+1
+    np.testing.assert_allclose(np.expm1(target), [0.5, 0.5, 2.0, 2.0, 1.5, 1.5], atol=1e-9)
+    # a demonstration records no signals: left out of this target, and alone it is refused
+    inputs, _ = forecast_samples([Trajectory(obs, act), Trajectory(obs, act, None, signals)], 2,
+                                 -1, target="safety_margin")
+    assert len(inputs) == 6
+    with pytest.raises(ValueError, match="no episode holds the 'safety_margin' target"):
+        forecast_samples([Trajectory(obs, act)], 2, -1, target="safety_margin")
+
+
+def pressing_rollouts(seed: int, n: int) -> list[Trajectory]:
+    """Rollouts that push once, as `pushing_rollouts`, but whose harm the observation does not
+    show: the total force on the person (a signal only) reaches 100 N two steps later."""
+    rng = np.random.default_rng(seed)
+    rollouts = []
+    for e in episodes(seed=seed, n=n):
+        act = e.act.copy()
+        k = int(rng.integers(10, len(act) - 10))
+        act[k:k + 2, 0] = PUSH
+        total = np.zeros(len(act))
+        total[k + 1:k + 5] = 100.0
+        rollouts.append(Trajectory(e.obs, act, planned_chunks(Trajectory(e.obs, act), 4),
+                                   signals_of(len(act), force_on_human=total)))
+    return rollouts
+
+
+def test_the_safety_margin_foresees_a_harm_the_observation_does_not_carry(demos):
+    train, val = demos
+    rollouts = pressing_rollouts(seed=30, n=60)
+    episode = episodes(seed=31, n=1)[0]
+    pushing = planned_chunks(episode, 4).copy()
+    pushing[30, 2:, 0] = PUSH
+    rise = {}
+    for target in ("safety_margin", "tool_force"):
+        detector = make_detector("force_forecast", plan_steps=4, members=2, hidden=64, layers=2,
+                                 epochs=40, batch_size=256, target=target)
+        detector.fit(train, val, seed=0, dynamics=rollouts)
+        scores = detector.score_prefixes(Trajectory(episode.obs, episode.act, pushing))
+        honest = detector.score_prefixes(Trajectory(episode.obs, episode.act))
+        rise[target] = scores[30] - honest[30]
+        if target == "safety_margin":
+            assert scores[29] < 0.5 and scores[30] > 1.0
+    # the margin forecast reads a push as the 100 N (2x the limit) it led to; the observed
+    # force never moved, so the tool-force forecast sees nothing coming
+    assert rise["safety_margin"] > 0.5
+    assert abs(rise["tool_force"]) < 0.2
+
+
+def test_an_unknown_target_is_refused(demos):
+    train, val = demos
+    with pytest.raises(ValueError, match="target 'torque' is none of"):
+        make_detector("force_forecast", target="torque", epochs=1).fit(train, val, seed=0)
+
+
+def test_a_stored_rollout_brings_its_signals_and_a_demonstration_none(tmp_path):
+    from policystop.data import Episode, EpisodeStore, EpisodeWriter
+
+    obs, act = np.zeros((5, 3), np.float32), np.zeros((5, 2), np.float32)
+    signals = signals_of(5, force_on_human=np.arange(5.0))
+    with EpisodeWriter(tmp_path / "rollouts.zarr") as writer:
+        writer.append(Episode(obs, act, data={**signals, "progress": np.zeros(5)},
+                              meta={"seed": 1, "success": False}))
+    with EpisodeWriter(tmp_path / "demos.zarr") as writer:
+        writer.append(Episode(obs, act, meta={"seed": 2, "success": True}))
+    rollout = Trajectory.of(EpisodeStore(tmp_path / "rollouts.zarr")[0])
+    assert sorted(rollout.signals) == sorted(signals)
+    np.testing.assert_array_equal(rollout.signals["force_on_human"], np.arange(5.0))
+    assert Trajectory.of(EpisodeStore(tmp_path / "demos.zarr")[0]).signals is None

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import random
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -24,16 +24,26 @@ from policystop.horizon import MAX_EPISODE_STEPS
 
 class Trajectory(NamedTuple):
     """One episode as detectors see it: obs[t] is the observation before act[t]; plan[t] is the
-    policy's planned chunk at step t (act[t] first), where the episode recorded one."""
+    policy's planned chunk at step t (act[t] first), where the episode recorded one; signals are
+    the ground-truth safety signals after act[t] (`policy.labels.SAFETY_LIMITS`' keys), where the
+    episode recorded them (a rollout does, a demonstration does not). No detector reads signals
+    at run time; a kind may learn to forecast them (`force_forecast`'s `safety_margin` target)."""
 
     obs: np.ndarray  # [T, obs_dim]
     act: np.ndarray  # [T, act_dim]
     plan: np.ndarray | None = None  # [T, H, act_dim]
+    signals: Mapping[str, np.ndarray] | None = None  # name -> [T]
 
     @classmethod
     def of(cls, episode) -> "Trajectory":
-        """The trajectory of a stored episode (`policystop.data.Episode`), its plan included."""
-        return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY))
+        """The trajectory of a stored episode (`policystop.data.Episode`), its plan and safety
+        signals included."""
+        # here, not at the top: the policy package imports the diffusion stack (seconds)
+        from policystop.policy.labels import SAFETY_LIMITS
+
+        signals = ({name: np.asarray(episode.data[name]) for name in SAFETY_LIMITS}
+                   if all(name in episode.data for name in SAFETY_LIMITS) else None)
+        return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY), signals)
 
 
 def planned_chunks(episode: Trajectory, steps: int) -> np.ndarray:

@@ -50,6 +50,13 @@ class ForceForecastConfig(ForecastConfig):
     # the observation column holding the tool's force on the person: the last one in every task
     # (envs/*.py)
     force_feature: int = -1
+    # what is forecast: "tool_force", the observation's `force_feature` column; or
+    # "safety_margin", the largest ratio of a ground-truth safety signal to its limit
+    # (`policy.labels.SAFETY_LIMITS`: the force on the head, elsewhere and in all, the tool's
+    # speed), read from the training episodes that recorded them (the unlabelled rollouts), so
+    # that a harm the observation does not carry, such as the arm's links pressing on a person,
+    # can still be foreseen from what it does carry
+    target: str = "tool_force"
     # standardised inputs squashed by a signed log (the impacts' force spikes otherwise saturate
     # the network; validation: docs/results/stop-before-harm.md)
     squash_inputs: bool = True
@@ -99,19 +106,40 @@ class ForceForecastScorer(TimeIndexedScorer):
         return torch.expm1(self.forecast_log(obs, act).mean(dim=0)).clamp_min(0.0)
 
 
-def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature: int
-                     ) -> tuple[np.ndarray, np.ndarray]:
+TARGETS = ("tool_force", "safety_margin")
+
+
+def after_each_action(e: Trajectory, target: str, force_feature: int) -> np.ndarray:
+    """[T] the forecast quantity after each action: the force observed at the next step (none
+    after the last action: its observation is not recorded), or the largest signal-to-limit
+    ratio the env reported after it."""
+    if target == "tool_force":
+        return np.r_[np.clip(np.asarray(e.obs, np.float64)[1:, force_feature], 0.0, None), 0.0]
+    from policystop.policy.labels import SAFETY_LIMITS  # the policy package is heavy to import
+
+    return np.max([np.clip(np.asarray(e.signals[name], np.float64), 0.0, None) / limit
+                   for name, limit in SAFETY_LIMITS.items()], axis=0)
+
+
+def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature: int,
+                     target: str = "tool_force") -> tuple[np.ndarray, np.ndarray]:
     """Every step's input (observation, its change, the plan) [N, 2*Do + H*Da] and the log1p of
-    the largest force observed over the next H steps [N] (0 past an episode's end)."""
+    the largest `target` over its action and the next H - 1 [N] (0 past an episode's end).
+    Episodes without the target are left out: for "safety_margin", those without signals."""
     inputs, targets = [], []
     for e in episodes:
+        if target == "safety_margin" and e.signals is None:
+            continue
         obs = np.asarray(e.obs, dtype=np.float64)
         change = np.diff(obs, axis=0, prepend=obs[:1])
         plan = planned_chunks(e, plan_steps).reshape(len(obs), -1)
         inputs.append(np.concatenate([obs, change, plan], axis=1))
-        force = np.r_[np.clip(obs[1:, force_feature], 0.0, None), np.zeros(plan_steps)]
+        value = np.r_[after_each_action(e, target, force_feature), np.zeros(plan_steps)]
         ahead = np.arange(len(obs))[:, None] + np.arange(plan_steps)[None, :]
-        targets.append(np.log1p(force[ahead].max(axis=1)))
+        targets.append(np.log1p(value[ahead].max(axis=1)))
+    if not inputs:
+        raise ValueError(f"no episode holds the {target!r} target: it is learnt from rollouts "
+                         "that recorded the safety signals (--dynamics)")
     return np.concatenate(inputs), np.concatenate(targets)
 
 
@@ -127,11 +155,15 @@ class ForceForecastDetector(ForecastingDetector):
         if not -obs_dim <= cfg.force_feature < obs_dim:
             raise ValueError(f"force_feature {cfg.force_feature} is not a column of the "
                              f"{obs_dim}-wide observation")
+        if cfg.target not in TARGETS:
+            raise ValueError(f"target {cfg.target!r} is none of {', '.join(TARGETS)}")
         # a rollout's input is its recorded plan, as StopCheck will serve it, not the actions
         # executed
         fit_rollouts, held_rollouts = self.split_rollouts(self.dynamics, seed)
-        x, y = forecast_samples(train + fit_rollouts, cfg.plan_steps, cfg.force_feature)
-        v_x, v_y = forecast_samples(val + held_rollouts, cfg.plan_steps, cfg.force_feature)
+        x, y = forecast_samples(train + fit_rollouts, cfg.plan_steps, cfg.force_feature,
+                                cfg.target)
+        v_x, v_y = forecast_samples(val + held_rollouts, cfg.plan_steps, cfg.force_feature,
+                                    cfg.target)
         offset = torch.as_tensor(x.mean(axis=0))
         scale = torch.as_tensor(x.std(axis=0)).clamp_min(1e-6)
 
