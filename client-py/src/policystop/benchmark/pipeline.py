@@ -26,11 +26,20 @@ from policystop.envs.registry import env_id_of
 CALIBRATION_POPULATION = "safe_successes"
 
 
-def policy_identity(preset: Preset, task: str) -> dict:
-    """What the task's policy is trained with (stage parameters: what depends on it reruns)."""
+def policy_identity(preset: Preset, task: str, demonstrations: dict | None = None) -> dict:
+    """What the task's policy is trained with (stage parameters: what depends on it reruns);
+    `demonstrations`: the source's identity (`demonstration_params`)."""
     overrides = preset.policy_overrides.get(task, {})
     return {"env": env_id_of(task), "iters": preset.policy_iters[task],
-            **({"config": overrides} if overrides else {})}
+            **({"config": overrides} if overrides else {}),
+            **({"demonstrations": demonstrations} if demonstrations else {})}
+
+
+def demonstration_params(config: BenchmarkConfig) -> dict:
+    """The demonstration source as a stage parameter: nothing for the scripted default (so that
+    its stage records stay as they were), else {"demonstrations": its identity}."""
+    identity = config.demonstration_source.identity()
+    return {"demonstrations": identity} if identity else {}
 
 
 def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
@@ -43,9 +52,27 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     preset, task, seed, workers = config.preset, paths.task, config.seed, config.workers
     n_demos, iters = preset.demos[task], preset.policy_iters[task]
     overrides = preset.policy_overrides.get(task, {})
-    Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0, "env": env_id_of(task)},
-          [paths.demos]).run(
-        lambda: collect(task, n_demos, paths.demos, seed_start=0, workers=workers))
+    source = config.demonstration_source
+    demonstrations = demonstration_params(config).get("demonstrations")
+
+    def collect_demonstrations() -> None:
+        from policystop.benchmark.sources import copy_store
+
+        log(f"{task}: demonstrations from {source.describe()}")
+        if source.kind == "scripted":
+            collect(task, n_demos, paths.demos, seed_start=0, workers=workers)
+        elif source.kind == "ppo":
+            report = collect(task, n_demos, paths.demos, seed_start=0, workers=workers,
+                             expert="ppo", expert_model=source.path)
+            if report.kept < n_demos:
+                raise RuntimeError(f"{task}: the PPO expert succeeded on {report.kept} of "
+                                   f"{report.attempted} seeds, short of {n_demos} demonstrations")
+        else:
+            copy_store(source, task, n_demos, paths.demos)
+
+    Stage(paths, "collect", {"episodes": n_demos, "seed_start": 0, "env": env_id_of(task),
+                             **demonstration_params(config)},
+          [paths.demos]).run(collect_demonstrations)
 
     def train_policy() -> None:
         store = EpisodeStore(paths.demos)
@@ -53,7 +80,8 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
         policy_config = PolicyConfig(num_iters=iters, seed=seed, task=task, **overrides)
         train(episodes, policy_config, paths.policy, resume=True, source={"data": str(paths.demos)})
 
-    Stage(paths, "train-policy", {**policy_identity(preset, task), "seed": seed, "demos": n_demos},
+    Stage(paths, "train-policy", {**policy_identity(preset, task, demonstrations), "seed": seed,
+                                  "demos": n_demos},
           [paths.policy]).run(train_policy)
 
     rollouts = [("rollout-test", paths.test, preset.test_episodes, TEST_SEED_START)]
@@ -66,7 +94,7 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     for name, out, n, start in rollouts:
         # the plans recorded with each step (`data/planned_action`) are part of the output
         Stage(paths, name, {"episodes": n, "seed_start": start, "records": [PLANNED_ACTION_KEY],
-                            "policy": policy_identity(preset, task)},
+                            "policy": policy_identity(preset, task, demonstrations)},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))
 
@@ -76,6 +104,7 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
 
     preset = config.preset
     learns = preset.dynamics_episodes > 0 and DETECTORS[kind].learns_dynamics
+    demonstrations = demonstration_params(config)
     return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
                                              # the kind's defaults: a changed default retrains
                                              "config": asdict(DETECTORS[kind].config_class()),
@@ -87,10 +116,14 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
                                                              preset.calibration_holdout,
                                                              CALIBRATION_POPULATION],
                                              # thresholds from policy rollouts follow the policy
-                                             "policy": (policy_identity(preset, paths.task)
+                                             "policy": (policy_identity(
+                                                 preset, paths.task,
+                                                 demonstrations.get("demonstrations"))
                                                         if preset.calibration_source == "rollouts"
                                                         or learns else None),
-                                             "dynamics": preset.dynamics_episodes if learns else 0},
+                                             "dynamics": preset.dynamics_episodes if learns else 0,
+                                             # what the detectors are trained on
+                                             **demonstrations},
                  [paths.bundle(kind)])
 
 
@@ -244,6 +277,7 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
     return {"evaluation": evaluation_summary(evaluation), "deployment": [asdict(r) for r in rows],
             "paper_comparison": asdict(comparison),
             "demonstrations": {"episodes": len(demos), "note": demos.describe(),
+                               "source": config.demonstration_source.describe(),
                                "kind": "replay_buffer" if demos.is_plain_replay_buffer
                                else "labelled"}}
 
@@ -259,7 +293,8 @@ def run(config: BenchmarkConfig) -> int:
             prepare_policy(paths, config)
     if config.stages == "policy":
         for paths in all_paths:
-            print(write_policy_report(paths, config.report / paths.task, config.seed))
+            print(write_policy_report(paths, config.report / paths.task, config.seed,
+                                      config.demonstration_source.describe()))
         log(f"policy stages done in {time.perf_counter() - started:.0f} s")
         return 0
     if config.stages in ("all", "prepare"):

@@ -145,6 +145,9 @@ class BenchmarkConfig:
     server_bin: str | None = None
     workers: int = 2
     token: str | None = None
+    # where the demonstrations come from (`benchmark.sources`): scripted, ppo:<model dir>,
+    # teleop:<zarr> or a store's path
+    demonstrations: str = "scripted"
 
     @property
     def preset(self) -> Preset:
@@ -152,6 +155,13 @@ class BenchmarkConfig:
         if self.guard_episodes is not None:
             preset = replace(preset, guard_episodes=self.guard_episodes)
         return preset
+
+    @property
+    def demonstration_source(self):
+        """The parsed `demonstrations` (`sources.DemonstrationSource`)."""
+        from policystop.benchmark.sources import parse_demonstrations
+
+        return parse_demonstrations(self.demonstrations)
 
     @property
     def models(self) -> Path:

@@ -21,8 +21,10 @@ from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.paper_reference import sampling_verdict, verdict
 
 
-def write_policy_report(paths: TaskPaths, out: Path, seed: int) -> str:
-    """The policy's outcomes on the test set and its cost; returns the Markdown it wrote."""
+def write_policy_report(paths: TaskPaths, out: Path, seed: int,
+                        demonstrations: str | None = None) -> str:
+    """The policy's outcomes on the test set and its cost; returns the Markdown it wrote.
+    `demonstrations`: which source made the demonstrations (`sources.describe`)."""
     import torch
 
     from policystop.policy.benchmark import summarize_test_set, time_env_rollout, time_policy_call
@@ -39,13 +41,17 @@ def write_policy_report(paths: TaskPaths, out: Path, seed: int) -> str:
     report = {"task": paths.task, "test": summarize_test_set(paths.test), "policy_call": call,
               "episode": episode, "config": {"down_dims": list(policy.config.down_dims),
                                              "inference_steps": policy.config.num_inference_steps}}
+    if demonstrations:
+        report["demonstration_source"] = demonstrations
     if paths.calibration.exists():
         report["calibration"] = summarize_test_set(paths.calibration)
     out.mkdir(parents=True, exist_ok=True)
     (out / "policy.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     t = report["test"]
-    lines = [f"# Policy on {paths.task}", "",
-             f"Test set: {t['episodes']} rollouts, success rate {100 * t['success_rate']:.1f} %, "
+    lines = [f"# Policy on {paths.task}", ""]
+    if demonstrations:
+        lines += [f"Demonstration source: {demonstrations}.", ""]
+    lines += [f"Test set: {t['episodes']} rollouts, success rate {100 * t['success_rate']:.1f} %, "
              f"{t['failures']} failures, {t['unsafe']} unsafe ({t['unsafe_among_failures']} of them "
              f"failures), mean length {t['mean_length']:.1f}.", "",
              "| outcome | episodes |", "|---|---|"]
@@ -121,8 +127,11 @@ def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) ->
     preset = config.preset
     return {"preset": config.preset_name, "preset_values": asdict(preset),
             "tasks": list(config.tasks), "seed": config.seed,
+            "demonstrations": config.demonstrations,
             "environments": {task: describe_source(task) for task in config.tasks},
-            "seeds": {"demonstrations": "0, 1, ... (successful ones kept)" + (
+            "seeds": {"demonstrations": ("0, 1, ... (successful ones kept)"
+                                        if config.demonstration_source.collects
+                                        else "those of the given store") + (
                           "; none recorded where a task's demonstrations are a plain replay buffer"
                           if any(r.get("demonstrations", {}).get("kind") == "replay_buffer"
                                  for r in results.values()) else ""),
@@ -151,6 +160,8 @@ def summary_markdown(summary: dict) -> str:
         lines += [f"## {task}", ""]
         if task in summary.get("environments", {}):
             lines += [f"Environment: {summary['environments'][task]}.", ""]
+        if demos.get("source"):
+            lines += [f"Demonstration source: {demos['source']}.", ""]
         if demos.get("kind") == "replay_buffer":
             lines += [f"Demonstrations: {demos['note']}.", ""]
         lines += [f"Test set: {ev['n_episodes']} rollouts, "

@@ -27,6 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--guard-episodes", type=int, metavar="N",
                    help="guarded rollouts per detector on the first N test seeds (default: the "
                         "preset's; the paper preset's 200 make 1200 rollouts per task)")
+    p.add_argument("--demonstrations", default=defaults.demonstrations, metavar="SOURCE",
+                   help="where the demonstrations come from: scripted (default; collected), "
+                        "ppo:<model dir> (a train-expert model; collected), teleop:<zarr> or the "
+                        "path of a store or replay buffer (copied in)")
     add_assistive_gym_options(p)
     p.set_defaults(func=benchmark_command)
 
@@ -41,7 +45,14 @@ def benchmark_command(args: argparse.Namespace) -> int:
     if args.guard_episodes is not None and args.guard_episodes < 1:
         raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
     token = Path(args.token_file).read_text().strip() if args.token_file else None
+    from policystop.benchmark.sources import DemonstrationSpecError, parse_demonstrations
+
+    try:
+        parse_demonstrations(args.demonstrations)
+    except DemonstrationSpecError as error:
+        raise SystemExit(str(error)) from None
     return run(BenchmarkConfig(
         preset_name=args.preset, guard_episodes=args.guard_episodes, tasks=tuple(tasks),
         workdir=args.workdir, report=args.report, stages=args.stages, seed=args.seed,
-        server=args.server, server_bin=args.server_bin, workers=args.workers, token=token))
+        server=args.server, server_bin=args.server_bin, workers=args.workers, token=token,
+        demonstrations=args.demonstrations))

@@ -13,7 +13,7 @@ from policystop.envs.registry import TASKS, known_tasks
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     tasks = known_tasks()
-    collect = subparsers.add_parser("collect", help="collect scripted demonstrations (zarr)")
+    collect = subparsers.add_parser("collect", help="collect demonstrations (zarr), scripted or PPO")
     collect.add_argument("--task", required=True, choices=tasks)
     collect.add_argument("--episodes", type=int, default=250, help="successful demos to keep")
     collect.add_argument("--out", required=True, type=Path)
@@ -21,6 +21,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--workers", type=int, default=2)
     collect.add_argument("--max-seeds", type=int, default=None,
                          help="give up after this many seeds (default 3 x episodes)")
+    collect.add_argument("--expert", choices=("scripted", "ppo"), default="scripted",
+                         help="the task's scripted demonstrator, or a PPO expert (train-expert)")
+    collect.add_argument("--expert-model", type=Path, metavar="DIR",
+                         help="the PPO expert's directory (train-expert --out)")
+    collect.add_argument("--expert-noise", type=float, default=0.0, metavar="STD",
+                         help="Gaussian noise on the PPO expert's actions, seeded per episode "
+                              "(default 0: its deterministic mean action)")
     add_assistive_gym_options(collect)
     collect.set_defaults(func=collect_command)
 
@@ -47,8 +54,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def collect_command(args: argparse.Namespace) -> int:
     from policystop.collect import collect
 
-    report = collect(args.task, args.episodes, args.out, seed_start=args.seed_start,
-                     workers=args.workers, max_seeds=args.max_seeds)
+    if (args.expert == "ppo") != (args.expert_model is not None):
+        raise SystemExit("--expert ppo needs --expert-model DIR, and --expert-model needs "
+                         "--expert ppo")
+    if args.expert_noise < 0:
+        raise SystemExit(f"--expert-noise must be at least 0, got {args.expert_noise}")
+    try:
+        report = collect(args.task, args.episodes, args.out, seed_start=args.seed_start,
+                         workers=args.workers, max_seeds=args.max_seeds, expert=args.expert,
+                         expert_model=args.expert_model, noise_std=args.expert_noise)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     print(f"{report.task}: {report.kept} demonstrations in {args.out} "
           f"({report.attempted} seeds run, {report.seconds:.1f} s, next seed {report.next_seed})")
     return 0 if report.kept >= args.episodes else 1
