@@ -29,13 +29,23 @@ install_python_env() {
 }
 
 # Debian packages the tests run for real: HAProxy, the fleet's balancer (tests/test_k8s_manifests.py
-# checks its configuration with `haproxy -c`; bench/serving/fleet.py measures through it).
+# checks its configuration with `haproxy -c`; bench/serving/fleet.py measures through it); Xvfb and
+# xdotool, the X server and the key events client-py/tests/test_teleop.py drives `policystop teleop`'s
+# pybullet window with, and the OpenGL that window draws with in software on a machine without a
+# GPU (libGL, Mesa's GLX and its llvmpipe driver). Each missing one is installed; none missing costs
+# a dpkg query per package.
+SYSTEM_PACKAGES=(haproxy xvfb xdotool libgl1 libglx-mesa0 libgl1-mesa-dri)
+
 install_system_packages() {
-  command -v haproxy >/dev/null 2>&1 && return 0
+  local package missing=()
+  for package in "${SYSTEM_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "ok installed" || missing+=("$package")
+  done
+  [ "${#missing[@]}" -eq 0 ] && return 0
   local sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
-  log "installing haproxy (Debian's package)"
+  log "installing ${missing[*]} (Debian's packages)"
   $sudo apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends haproxy >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 }
 
 build_server() {

@@ -6,10 +6,10 @@ import argparse
 import sys
 
 from policystop.commands import (apply_assistive_gym_options, benchmark, detectors, evaluate,
-                                 expert, lerobot, policy, sim)
+                                 expert, lerobot, policy, sim, teleop)
 
 # Each group registers its own subcommands, in this order in --help; each subcommand sets `func`.
-GROUPS = (sim, expert, lerobot, policy, detectors, evaluate, benchmark)
+GROUPS = (sim, expert, teleop, lerobot, policy, detectors, evaluate, benchmark)
 
 
 def build_parser() -> argparse.ArgumentParser:

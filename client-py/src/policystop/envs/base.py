@@ -1,6 +1,7 @@
 """Common machinery of the four caregiving tasks (docs/dataset-format.md is the contract).
 
-Each env owns one pybullet DIRECT client. The static scene (floor, furniture, robot) is built
+Each env owns one pybullet DIRECT client (a GUI window with render_mode="human", one per
+process, as teleoperation uses). The static scene (floor, furniture, robot) is built
 once and saved; `reset` restores that state, rebuilds only the human (the body size is
 randomised) and re-randomises the task from the episode's seeded RNG, so
 `reset(seed=s)` fully determines the episode.
@@ -26,6 +27,7 @@ from policystop.horizon import MAX_EPISODE_STEPS
 
 TIME_STEP = 0.02
 SUB_STEPS = 5
+GUI_OPTIONS = "--width=1024 --height=768"  # the window of render_mode="human"
 JOINT_LIMIT_MARGIN = 0.02  # rad: a joint this close to a limit counts as saturated
 # Human joint motor forces (N m) at full strength: neck yaw, pitch, shoulder x3, elbow, wrist.
 HUMAN_FORCES = np.array([20.0, 20.0, 30.0, 30.0, 15.0, 15.0, 5.0])
@@ -54,7 +56,7 @@ def quat_multiply(a, b) -> np.ndarray:
 class CaregivingEnv(gym.Env):
     """Base class; subclasses define the scene, the human posture, observation and success."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
     task: str = ""
     obs_dim: int = 0
     posture: str = "sitting"
@@ -66,14 +68,16 @@ class CaregivingEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, terminate_on_success: bool = True,
                  max_steps: int = MAX_EPISODE_STEPS):
-        if render_mode not in (None, "rgb_array"):
+        if render_mode not in (None, "rgb_array", "human"):
             raise ValueError(f"unsupported render_mode {render_mode!r}")
         self.render_mode = render_mode
         self.terminate_on_success = terminate_on_success
         self.max_steps = max_steps
         self.action_space = gym.spaces.Box(-1.0, 1.0, (N_JOINTS,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
-        self.client = pb.connect(pb.DIRECT)
+        self.client = (pb.connect(pb.GUI, options=GUI_OPTIONS) if render_mode == "human"
+                       else pb.connect(pb.DIRECT))
+        self._pause_drawing(True)
         pb.setGravity(0, 0, -9.81, physicsClientId=self.client)
         pb.setTimeStep(TIME_STEP, physicsClientId=self.client)
         self._build_static_scene()
@@ -92,6 +96,13 @@ class CaregivingEnv(gym.Env):
         self.np_random_episode = np.random.default_rng(0)
         self.steps = 0
         self._success = False
+        self._pause_drawing(False)
+
+    def _pause_drawing(self, paused: bool) -> None:
+        """The window of render_mode "human" draws every body as it is made: paused for builds."""
+        if self.render_mode == "human":
+            pb.configureDebugVisualizer(pb.COV_ENABLE_RENDERING, int(not paused),
+                                        physicsClientId=self.client)
 
     # ----------------------------------------------------------------- subclass interface
     def _build_static_scene(self) -> None:
@@ -181,6 +192,7 @@ class CaregivingEnv(gym.Env):
     # ----------------------------------------------------------------- gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self._pause_drawing(True)
         # One generator per episode, derived from the seed only: human, task and tremor noise.
         episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
         self.np_random_episode = rng = np.random.default_rng(episode_seed)
@@ -202,6 +214,7 @@ class CaregivingEnv(gym.Env):
         self.human.hold_posture(self.client, self._human_targets, self._human_forces)
         contacts = self.last_contacts = self._contacts()
         self._success = self.is_success()
+        self._pause_drawing(False)
         return self._observation(contacts), self._info(contacts)
 
     def _apply_range_of_motion(self, params: hm.HumanParams) -> None:
@@ -289,6 +302,9 @@ class CaregivingEnv(gym.Env):
 
     # ----------------------------------------------------------------- rendering
     def render(self):
+        if self.render_mode == "human":
+            self._before_render()  # the window draws itself; this places the visual-only markers
+            return None
         if self.render_mode != "rgb_array":
             return None
         camera = self.camera
