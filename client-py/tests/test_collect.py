@@ -38,7 +38,7 @@ def test_sim_benchmark_reports_the_limits_the_rollout_labels_use():
     verdicts = {}
     for seed in (0, 17):
         infos = run_episode(env, seed).infos
-        _, _, steps, _, exceeded = run_demonstration(("feeding", seed))
+        _, _, steps, _, exceeded = run_demonstration(("feeding", seed, None))
         assert steps == len(infos["force_head"])
         assert list(exceeded) == exceeded_limits(infos)
         verdicts[seed] = exceeded

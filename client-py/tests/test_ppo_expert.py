@@ -162,6 +162,31 @@ def test_collect_with_the_ppo_expert_writes_its_deterministic_actions(trained, t
               str(tmp_path / "y.zarr"), "--expert", "ppo", "--expert-model", str(root / "a")])
 
 
+def test_sim_benchmark_measures_the_ppo_expert(trained, capsys, monkeypatch):
+    from policystop.cli import main
+    from policystop.envs.arm_manipulation import ArmManipulationEnv
+    from policystop.sim_benchmark import benchmark_tasks
+
+    root, _ = trained
+    expert = ppo.PPOExpert.load(root / "a")
+    env = make_env(TASK)
+    lengths = [len(expert.episode(env, seed).actions) for seed in (4, 5)]
+    # the pool's workers run the same expert on the same seeds (fork inherits the patch below,
+    # which the direct episodes above did not have: a success after 6 steps)
+    results = next(benchmark_tasks([TASK], 2, seed_start=4, workers=1,
+                                   expert_model=str(root / "a"))).results
+    # the untrained expert, not the scripted demonstrator (which succeeds in about 80 steps)
+    assert [r.steps for r in results] == lengths and not any(r.success for r in results)
+    monkeypatch.setattr(ArmManipulationEnv, "is_success", lambda self: self.steps >= 6)
+    assert main(["sim-benchmark", "--task", TASK, "--seeds", "2", "--workers", "1",
+                 "--expert-model", str(root / "a")]) == 1  # 6-step demos miss the length target
+    assert "success 100.0% (2/2)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="trained on arm_manipulation, not feeding"):
+        main(["sim-benchmark", "--task", "feeding", "--expert-model", str(root / "a")])
+    with pytest.raises(SystemExit, match="needs the one --task"):
+        main(["sim-benchmark", "--expert-model", str(root / "a")])
+
+
 def test_noise_is_seeded_and_stated(trained):
     root, _ = trained
     noisy = ppo.PPOExpert.load(root / "a", noise_std=0.3)

@@ -1,8 +1,9 @@
-"""How well the simulated tasks and their demonstrators serve the pipeline: demonstrator success,
+"""How well the simulated tasks and their demonstrators (scripted, or a PPO expert) serve the pipeline: demonstrator success,
 env speed, demonstration length, the time to collect 1000 demonstrations, and how often the
 demonstrator itself crosses the safety limits that the rollouts are labelled by.
 
-    benchmark_tasks(tasks, seeds, seed_start=0, workers=2) -> iterator of TaskBenchmark
+    benchmark_tasks(tasks, seeds, seed_start=0, workers=2, expert_model=None)
+        -> iterator of TaskBenchmark
 
 The env's own speed is timed around `env.step` alone (the demonstrator's IK is not the env's cost).
 """
@@ -28,6 +29,7 @@ TARGET_MEDIAN_LENGTH = (60, 160)
 TARGET_COLLECT_SECONDS = 15 * 60  # for 1000 demonstrations
 
 _worker_envs: dict = {}  # task -> env, built once per worker process
+_worker_ppo: dict = {}  # model directory -> PPO expert, loaded once per worker process
 
 
 class SeedResult(NamedTuple):
@@ -38,15 +40,31 @@ class SeedResult(NamedTuple):
     exceeded: tuple[str, ...]  # the rollout labels' safety limits that the episode exceeded
 
 
-def run_demonstration(job: tuple[str, int]) -> SeedResult:
-    """One demonstration of `(task, seed)`, as a pool worker runs it."""
-    task, seed = job
+def seeded_expert(env, seed: int, expert_model: str | None):
+    """The demonstrator of one episode: the task's scripted one, or the PPO expert in
+    `expert_model` (its mean action), reset for `seed` as `collect` resets it."""
+    if expert_model is None:
+        expert = make_expert(env, expert_seed(seed))
+        expert.reset()
+        return expert
+    from policystop.experts.ppo import PPOExpert
+
+    expert = _worker_ppo.get(expert_model)
+    if expert is None:
+        expert = _worker_ppo[expert_model] = PPOExpert.load(expert_model)
+    expert.reset(expert_seed(seed))
+    return expert
+
+
+def run_demonstration(job: tuple[str, int, str | None]) -> SeedResult:
+    """One demonstration of `(task, seed, PPO model directory or None)`, as a pool worker runs
+    it."""
+    task, seed, expert_model = job
     env = _worker_envs.get(task)
     if env is None:
         env = _worker_envs[task] = make_env(task)
     observation, _ = env.reset(seed=seed)
-    expert = make_expert(env, expert_seed(seed))
-    expert.reset()
+    expert = seeded_expert(env, seed, expert_model)
     step_seconds, steps, success, done = 0.0, 0, False, False
     signals: dict[str, list[float]] = {name: [] for name in SAFETY_LIMITS}
     while not done:
@@ -111,12 +129,13 @@ class TaskBenchmark:
 
 
 def benchmark_tasks(tasks: Sequence[str], seeds: int, seed_start: int = 0,
-                    workers: int = 2) -> Iterator[TaskBenchmark]:
-    """Seeds seed_start ... seed_start + seeds - 1 of each task in turn, on one pool of `workers`."""
+                    workers: int = 2, expert_model: str | None = None) -> Iterator[TaskBenchmark]:
+    """Seeds seed_start ... seed_start + seeds - 1 of each task in turn, on one pool of `workers`;
+    the scripted demonstrators, or the PPO expert in `expert_model`."""
     context = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     with context.Pool(workers) as pool:
         for task in tasks:
-            jobs = [(task, s) for s in range(seed_start, seed_start + seeds)]
+            jobs = [(task, s, expert_model) for s in range(seed_start, seed_start + seeds)]
             started = time.perf_counter()
             results = pool.map(run_demonstration, jobs, chunksize=4)
             yield TaskBenchmark(task, results, time.perf_counter() - started)

@@ -47,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.add_argument("--seeds", type=int, default=100)
     bench.add_argument("--seed-start", type=int, default=0)
     bench.add_argument("--workers", type=int, default=2)
+    bench.add_argument("--expert-model", type=Path, metavar="DIR",
+                       help="a PPO expert of train-expert (its mean action) instead of the "
+                            "scripted demonstrator; with one --task, the one it was trained on")
     add_assistive_gym_options(bench)
     bench.set_defaults(func=sim_benchmark_command)
 
@@ -105,9 +108,19 @@ def sim_benchmark_command(args: argparse.Namespace) -> int:
     print(f"targets: success >= {TARGET_SUCCESS:.0%}, >= {TARGET_STEPS_PER_SECOND} env steps/s "
           f"per core (incl. info), median demo length in {TARGET_MEDIAN_LENGTH}, "
           f"1000 demos < {TARGET_COLLECT_SECONDS / 60:.0f} min on {args.workers} workers")
+    tasks = args.task or sorted(TASKS)
+    expert_model = None
+    if args.expert_model is not None:
+        from policystop.experts.ppo import trained_task
+
+        if len(tasks) != 1:
+            raise SystemExit("--expert-model needs the one --task its expert was trained on")
+        if trained_task(args.expert_model) not in (None, tasks[0]):
+            raise SystemExit(f"--expert-model {args.expert_model} was trained on "
+                             f"{trained_task(args.expert_model)}, not {tasks[0]}")
+        expert_model = str(args.expert_model.resolve())
     all_ok = True
-    for bench in benchmark_tasks(args.task or sorted(TASKS), args.seeds, args.seed_start,
-                                 args.workers):
+    for bench in benchmark_tasks(tasks, args.seeds, args.seed_start, args.workers, expert_model):
         checks = bench.checks()
         all_ok &= all(checks.values())
         verdict = " ".join(f"{k}:{'ok' if v else 'MISS'}" for k, v in checks.items())
