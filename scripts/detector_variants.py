@@ -113,11 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--epochs-scale", type=float, default=1.0,
                         help="as the benchmark preset's detector_epochs_scale (small: 0.1)")
+    parser.add_argument("--configs", type=json.loads, metavar="JSON",
+                        help="a JSON list of variants to run (with one kind) instead of its table, "
+                             "e.g. '[{\"rollouts\": true, \"target\": \"safety_margin\"}]'")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
                              "calibration's) for the variants whose forward model learns from them")
     args = parser.parse_args(argv)
+    if args.configs is not None and "," in args.kinds:
+        parser.error("--configs takes one kind in --kinds")
     torch.set_num_threads(1)
     root = args.workdir / args.task
     demos = [Trajectory.of(e) for e in EpisodeStore(root / "demos.zarr")]
@@ -126,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     results = []
     for kind in args.kinds.split(","):
-        for config in VARIANTS[kind]:
+        for config in VARIANTS[kind] if args.configs is None else args.configs:
             if config.get("rollouts") and not dynamics:
                 continue
             result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed,

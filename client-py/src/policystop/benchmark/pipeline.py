@@ -106,8 +106,10 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
     learns = preset.dynamics_episodes > 0 and DETECTORS[kind].learns_dynamics
     demonstrations = demonstration_params(config)
     return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
-                                             # the kind's defaults: a changed default retrains
-                                             "config": asdict(DETECTORS[kind].config_class()),
+                                             # the kind's config on this task: a changed
+                                             # default or override retrains
+                                             "config": asdict(DETECTORS[kind].config_class(
+                                                 **preset.detector_config(paths.task, kind))),
                                              "epochs_scale": preset.detector_epochs_scale,
                                              "seed": config.seed, "alpha": preset.alpha,
                                              "demos": preset.demos[paths.task],
@@ -158,7 +160,8 @@ def train_detectors(paths: TaskPaths, config: BenchmarkConfig, kinds: list[str])
     train_set, val_set = split_train_val(demos, 0.1, seed)
     for kind in kinds:
         def fit_and_export(kind: str = kind) -> None:
-            detector = make_detector(kind, epochs_scale=preset.detector_epochs_scale)
+            detector = make_detector(kind, epochs_scale=preset.detector_epochs_scale,
+                                     **preset.detector_config(paths.task, kind))
             dynamics = ([Trajectory.of(e) for e in EpisodeStore(paths.dynamics)]
                         if preset.dynamics_episodes and detector.learns_dynamics else [])
             detector.fit(train_set, val_set, seed=seed, dynamics=dynamics)

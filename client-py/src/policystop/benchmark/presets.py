@@ -57,6 +57,10 @@ class Preset:
     dynamics_episodes: int = 0
     # PolicyConfig fields that differ from the defaults, per task.
     policy_overrides: dict[str, dict] = field(default_factory=dict)
+    # Detector config fields that differ from a kind's defaults, per task and kind
+    # ({task: {kind: {field: value}}}), each chosen on validation data
+    # (docs/results/stop-before-harm.md)
+    detector_overrides: dict[str, dict[str, dict]] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
                               "tranad", "envelope", "phase_novelty", "plan_forecast",
                               "force_forecast")
@@ -69,6 +73,15 @@ class Preset:
             if missing or c.name in self.kinds:
                 raise ValueError(f"combination {c.name}: components {missing} are not among the "
                                  f"preset's kinds, or its name is one of them")
+        for task, kinds in self.detector_overrides.items():
+            unknown = [k for k in kinds if k not in self.kinds]
+            if unknown:
+                raise ValueError(f"detector overrides on {task} for {unknown}, none of the "
+                                 f"preset's kinds")
+
+    def detector_config(self, task: str, kind: str) -> dict:
+        """The fields of `kind`'s config that differ from its defaults on `task`."""
+        return self.detector_overrides.get(task, {}).get(kind, {})
 
     @property
     def detectors(self) -> tuple[str, ...]:
@@ -80,6 +93,13 @@ def per_task(values: dict) -> dict:
     """A per-task setting for our tasks and the fork's same-named ones ("assistive:feeding")."""
     return {**values, **{ASSISTIVE_PREFIX + task: value for task, value in values.items()}}
 
+
+# Arm Manipulation's harm is the robot's total force on the person, mostly its links', which the
+# observation lacks: the force forecast learns the safety margin from the dynamics rollouts'
+# recorded signals instead of the tool's force (validation, embedded default: 33 of 53 unsafe
+# calibration rollouts stopped before harm against 15; docs/results/stop-before-harm.md). Our task
+# only: the fork's was not validated with it.
+ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_margin"}}}
 
 PRESETS = {
     # Every stage and every report file at the least size that runs them; the numbers mean
@@ -103,7 +123,7 @@ PRESETS = {
                     policy_overrides=per_task({t: {"learning_rate": 3e-4} for t in TASKS}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
-                    dynamics_episodes=200,
+                    dynamics_episodes=200, detector_overrides=ARM_SAFETY_MARGIN,
                     # without plan_forecast, which the force forecast superseded on the validation
                     # rollouts (79 of 149 impacts stopped before the harm against 16,
                     # docs/results/stop-before-harm.md), to keep the main job within 20 minutes
@@ -124,7 +144,8 @@ PRESETS = {
                     # the combination's alpha/2 needs (39 conformal), hence 200.
                     test_episodes=200, calibration_episodes=200,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
-                    calibration_source="rollouts", dynamics_episodes=200),
+                    calibration_source="rollouts", dynamics_episodes=200,
+                    detector_overrides=ARM_SAFETY_MARGIN),
 }
 
 

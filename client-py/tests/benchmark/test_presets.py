@@ -1,0 +1,36 @@
+"""A preset's per-task detector overrides: they reach the stage's parameters (so a change
+retrains) and only on their task."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from policystop.benchmark import presets
+from policystop.benchmark.pipeline import detector_stage
+from policystop.benchmark.presets import PRESETS, BenchmarkConfig
+from policystop.benchmark.stages import TaskPaths
+
+OVERRIDE = {"arm_manipulation": {"force_forecast": {"target": "safety_margin"}}}
+
+
+def stage_config(tmp_path, preset_name: str, task: str) -> dict:
+    config = BenchmarkConfig(preset_name=preset_name, tasks=(task,), workdir=tmp_path)
+    paths = TaskPaths(tmp_path / task, tmp_path / "models", task)
+    return detector_stage(paths, config, "force_forecast").params["config"]
+
+
+def test_an_override_changes_its_task_only(tmp_path, monkeypatch):
+    monkeypatch.setitem(presets.PRESETS, "overridden",
+                        replace(PRESETS["small"], detector_overrides=OVERRIDE))
+    assert stage_config(tmp_path, "overridden", "arm_manipulation")["target"] == "safety_margin"
+    assert stage_config(tmp_path, "small", "arm_manipulation")["target"] == "tool_force"
+    # the other task keeps the parameters of a preset without overrides: its stage is not redone
+    assert (stage_config(tmp_path, "overridden", "feeding")
+            == stage_config(tmp_path, "small", "feeding"))
+
+
+def test_an_override_for_a_kind_the_preset_lacks_is_refused():
+    with pytest.raises(ValueError, match="none of the preset's kinds"):
+        replace(PRESETS["small"], detector_overrides={"feeding": {"plan_forecast": {}}})
