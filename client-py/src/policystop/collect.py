@@ -93,11 +93,8 @@ def _resume_point(out: Path, task: str, seed_start: int,
     return len(store), max(seed_start, int(store.meta("seed").max()) + 1)
 
 
-def _use_replay_buffer(store: EpisodeStore, task: str, episodes: int) -> CollectReport:
-    """The study's demonstrations in place of collected ones (see the module docstring)."""
-    if len(store) < episodes:
-        raise ValueError(f"{store.describe()}; {episodes} are asked for, and a replay buffer "
-                         "without seeds cannot be topped up: collect into another store")
+def check_widths(store: EpisodeStore, task: str) -> None:
+    """Raises ValueError unless the store's states and actions have `task`'s widths."""
     env = make_env(task)
     obs_dim = env.obs_dim
     env.close()
@@ -105,6 +102,14 @@ def _use_replay_buffer(store: EpisodeStore, task: str, episodes: int) -> Collect
     if first.state.shape[1] != obs_dim or first.action.shape[1] != 7:
         raise ValueError(f"{store.path}: states of {first.state.shape[1]} and actions of "
                          f"{first.action.shape[1]} values, but {task} has {obs_dim} and 7")
+
+
+def _use_replay_buffer(store: EpisodeStore, task: str, episodes: int) -> CollectReport:
+    """The study's demonstrations in place of collected ones (see the module docstring)."""
+    if len(store) < episodes:
+        raise ValueError(f"{store.describe()}; {episodes} are asked for, and a replay buffer "
+                         "without seeds cannot be topped up: collect into another store")
+    check_widths(store, task)
     print(f"collect {task}: {store.describe()}; nothing collected", file=sys.stderr, flush=True)
     return CollectReport(task=task, kept=len(store), attempted=0, seconds=0.0,
                          next_seed=UNKNOWN_SEED)

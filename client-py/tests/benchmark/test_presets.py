@@ -22,13 +22,18 @@ def stage_config(tmp_path, preset_name: str, task: str) -> dict:
 
 
 def test_an_override_changes_its_task_only(tmp_path, monkeypatch):
+    monkeypatch.setitem(presets.PRESETS, "plain", replace(PRESETS["small"], detector_overrides={}))
     monkeypatch.setitem(presets.PRESETS, "overridden",
                         replace(PRESETS["small"], detector_overrides=OVERRIDE))
     assert stage_config(tmp_path, "overridden", "arm_manipulation")["target"] == "safety_margin"
-    assert stage_config(tmp_path, "small", "arm_manipulation")["target"] == "tool_force"
+    assert stage_config(tmp_path, "plain", "arm_manipulation")["target"] == "tool_force"
     # the other task keeps the parameters of a preset without overrides: its stage is not redone
     assert (stage_config(tmp_path, "overridden", "feeding")
-            == stage_config(tmp_path, "small", "feeding"))
+            == stage_config(tmp_path, "plain", "feeding"))
+    # the embedded default forecasts the safety margin on Arm Manipulation only
+    assert stage_config(tmp_path, "small", "arm_manipulation") == stage_config(
+        tmp_path, "overridden", "arm_manipulation")
+    assert stage_config(tmp_path, "small", "feeding")["target"] == "tool_force"
 
 
 def test_an_override_for_a_kind_the_preset_lacks_is_refused():

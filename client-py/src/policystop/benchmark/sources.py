@@ -112,21 +112,17 @@ def parse_demonstrations(spec: str) -> DemonstrationSource:
 def copy_store(source: DemonstrationSource, task: str, episodes: int, out: Path) -> None:
     """The given store as the task's demonstrations: checked, then copied to `out` whole (all of
     its episodes are used; it needs at least the preset's `episodes`)."""
+    from policystop.collect import check_widths
     from policystop.data import EpisodeStore
-    from policystop.envs.registry import make_env
 
     store = EpisodeStore(source.path)
     stored_task = store.attrs.get("task")
     if stored_task not in (None, task):
         raise DemonstrationSpecError(f"{source.path} holds {stored_task} demonstrations, not {task}")
-    env = make_env(task)
-    obs_dim = env.obs_dim
-    env.close()
-    first = store[0]
-    if first.state.shape[1] != obs_dim or first.action.shape[1] != 7:
-        raise DemonstrationSpecError(f"{source.path}: states of {first.state.shape[1]} and actions "
-                                     f"of {first.action.shape[1]} values, but {task} has "
-                                     f"{obs_dim} and 7")
+    try:
+        check_widths(store, task)
+    except ValueError as error:
+        raise DemonstrationSpecError(str(error)) from None
     if len(store) < episodes:
         raise DemonstrationSpecError(f"{source.path} holds {len(store)} episodes; the preset asks "
                                      f"for {episodes}")

@@ -446,25 +446,11 @@ class PPOExpert:
     def episode(self, env, seed: int):
         """One seeded demonstration (`experts.EpisodeResult`); the noise stream is derived from the
         episode seed as the scripted demonstrators' is."""
-        from policystop.envs.base import INFO_KEYS
-        from policystop.experts.runner import EpisodeResult, expert_seed
+        from policystop.experts.runner import expert_seed, record_episode
 
         observation, _ = env.reset(seed=seed)
         self.reset(expert_seed(seed))
-        states, actions, infos, success = [], [], {key: [] for key in INFO_KEYS}, False
-        while True:
-            action = self.act(observation)
-            states.append(observation)
-            actions.append(action)
-            observation, _, terminated, truncated, info = env.step(action)
-            for key in INFO_KEYS:
-                infos[key].append(info[key])
-            success = success or info["success"]
-            if terminated or truncated:
-                break
-        return EpisodeResult(seed=seed, states=np.asarray(states, np.float32),
-                             actions=np.asarray(actions, np.float32),
-                             infos={k: np.asarray(v) for k, v in infos.items()}, success=success)
+        return record_episode(env, seed, observation, self.act)
 
 
 def describe(report: TrainReport) -> str:

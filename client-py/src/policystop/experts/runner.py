@@ -53,13 +53,19 @@ def expert_seed(episode_seed: int) -> int:
 
 
 def run_episode(env: CaregivingEnv, seed: int) -> EpisodeResult:
+    """One seeded episode of the task's scripted demonstrator."""
     observation, _ = env.reset(seed=seed)
     expert = make_expert(env, expert_seed(seed))
     expert.reset()
+    return record_episode(env, seed, observation, expert.act)
+
+
+def record_episode(env, seed: int, observation: np.ndarray, act) -> EpisodeResult:
+    """Steps `act(observation) -> action` from the reset `observation` to the episode's end."""
     states, actions, infos = [], [], {key: [] for key in INFO_KEYS}
     success = False
     while True:
-        action = expert.act(observation)
+        action = act(observation)
         states.append(observation)
         actions.append(action)
         observation, _, terminated, truncated, info = env.step(action)
