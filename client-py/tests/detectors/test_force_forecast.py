@@ -41,6 +41,11 @@ def test_the_target_is_the_largest_force_of_the_next_steps():
     np.testing.assert_array_equal(inputs[3, 3:6], obs[3] - obs[2])
     np.testing.assert_array_equal(inputs[4, 6:], act[[4, 5]].reshape(-1))
     np.testing.assert_array_equal(inputs[5, 6:], act[[5, 5]].reshape(-1))  # the last one held
+    # a look-ahead longer than the plan widens the target's window, not the inputs
+    wide_inputs, wide = forecast_samples([Trajectory(obs, act)], plan_steps=2, force_feature=-1,
+                                         lookahead=4)
+    np.testing.assert_allclose(np.expm1(wide), [20.0, 20.0, 20.0, 20.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_array_equal(wide_inputs, inputs)
 
 
 def test_a_plan_that_pushes_raises_the_score_before_it_is_executed(demos):

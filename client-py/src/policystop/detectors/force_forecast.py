@@ -57,6 +57,10 @@ class ForceForecastConfig(ForecastConfig):
     # that a harm the observation does not carry, such as the arm's links pressing on a person,
     # can still be foreseen from what it does carry
     target: str = "tool_force"
+    # steps over which the target's largest value is forecast, from the step's own action on;
+    # 0: the plan's `plan_steps`. Longer than the plan, the forecast also covers what the policy
+    # will plan next from where this plan leads; the inputs stay the observation and the plan
+    lookahead: int = 0
     # standardised inputs squashed by a signed log (the impacts' force spikes otherwise saturate
     # the network; validation: docs/results/stop-before-harm.md)
     squash_inputs: bool = True
@@ -122,10 +126,13 @@ def after_each_action(e: Trajectory, target: str, force_feature: int) -> np.ndar
 
 
 def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature: int,
-                     target: str = "tool_force") -> tuple[np.ndarray, np.ndarray]:
+                     target: str = "tool_force", lookahead: int = 0
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Every step's input (observation, its change, the plan) [N, 2*Do + H*Da] and the log1p of
-    the largest `target` over its action and the next H - 1 [N] (0 past an episode's end).
-    Episodes without the target are left out: for "safety_margin", those without signals."""
+    the largest `target` over its action and the next L - 1 [N] (0 past an episode's end), L the
+    `lookahead` (0: H). Episodes without the target are left out: for "safety_margin", those
+    without signals."""
+    steps = lookahead or plan_steps
     inputs, targets = [], []
     for e in episodes:
         if target == "safety_margin" and e.signals is None:
@@ -134,8 +141,8 @@ def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature:
         change = np.diff(obs, axis=0, prepend=obs[:1])
         plan = planned_chunks(e, plan_steps).reshape(len(obs), -1)
         inputs.append(np.concatenate([obs, change, plan], axis=1))
-        value = np.r_[after_each_action(e, target, force_feature), np.zeros(plan_steps)]
-        ahead = np.arange(len(obs))[:, None] + np.arange(plan_steps)[None, :]
+        value = np.r_[after_each_action(e, target, force_feature), np.zeros(steps)]
+        ahead = np.arange(len(obs))[:, None] + np.arange(steps)[None, :]
         targets.append(np.log1p(value[ahead].max(axis=1)))
     if not inputs:
         raise ValueError(f"no episode holds the {target!r} target: it is learnt from rollouts "
@@ -157,13 +164,15 @@ class ForceForecastDetector(ForecastingDetector):
                              f"{obs_dim}-wide observation")
         if cfg.target not in TARGETS:
             raise ValueError(f"target {cfg.target!r} is none of {', '.join(TARGETS)}")
+        if cfg.lookahead < 0:
+            raise ValueError(f"lookahead {cfg.lookahead} is negative")
         # a rollout's input is its recorded plan, as StopCheck will serve it, not the actions
         # executed
         fit_rollouts, held_rollouts = self.split_rollouts(self.dynamics, seed)
         x, y = forecast_samples(train + fit_rollouts, cfg.plan_steps, cfg.force_feature,
-                                cfg.target)
+                                cfg.target, cfg.lookahead)
         v_x, v_y = forecast_samples(val + held_rollouts, cfg.plan_steps, cfg.force_feature,
-                                    cfg.target)
+                                    cfg.target, cfg.lookahead)
         offset = torch.as_tensor(x.mean(axis=0))
         scale = torch.as_tensor(x.std(axis=0)).clamp_min(1e-6)
 
