@@ -26,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=defaults.workers)
     p.add_argument("--guard-episodes", type=int, metavar="N",
                    help="guarded rollouts per detector on the first N test seeds (default: the "
-                        "preset's; the paper preset's 200 make 1200 rollouts per task)")
+                        "preset's: 200 per detector at paper size)")
     p.add_argument("--demonstrations", default=defaults.demonstrations, metavar="SOURCE",
                    help="where the demonstrations come from: scripted (default; collected), "
                         "ppo:<model dir> (a train-expert model; collected), teleop:<zarr> or the "
