@@ -92,6 +92,8 @@ def test_training_is_seeded_checkpointed_and_plotted(trained):
                              root / "c", progress=False)
     assert other.timesteps == 128
     assert any(not torch.equal(a[k], weights(root / "c")[k]) for k in a)
+    # the same weights have the same name, saved at another time; other weights another name
+    assert ppo.model_sha(root / "a") == ppo.model_sha(root / "b") != ppo.model_sha(root / "c")
     assert first.timesteps == 256 and [c["timesteps"] for c in first.curve] == [128, 256]
     for name in (ppo.MODEL_FILE, ppo.NORM_FILE, ppo.STATE_FILE, ppo.CURVE_FILE):
         assert (root / "a" / name).exists()

@@ -47,6 +47,7 @@ import hashlib
 import json
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -218,12 +219,16 @@ def _make_vec_env(config: TrainConfig, seed: int):
 
 
 def model_sha(model_dir: str | Path) -> str:
-    """The first 12 hex digits of the SHA-256 of the model's weights and normalisation."""
+    """The first 12 hex digits of the SHA-256 of the model's weights and normalisation. The
+    weights are the zip's `policy.pth` member, not the zip: its other members carry the save's
+    date and the machine's versions, which would name one model differently on every save."""
     model_dir = Path(model_dir)
     digest = hashlib.sha256()
-    for name in (MODEL_FILE, NORM_FILE):
-        if (model_dir / name).exists():
-            digest.update((model_dir / name).read_bytes())
+    if (model_dir / MODEL_FILE).exists():
+        with zipfile.ZipFile(model_dir / MODEL_FILE) as archive:
+            digest.update(archive.read("policy.pth"))
+    if (model_dir / NORM_FILE).exists():
+        digest.update((model_dir / NORM_FILE).read_bytes())
     return digest.hexdigest()[:12]
 
 
