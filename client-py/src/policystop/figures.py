@@ -154,10 +154,15 @@ def plot_demonstration(path: Path, title: str, guarded_frames: Mapping[int, np.n
     top = max(10.0, float(finite.max()) * 2) if finite.size else 10.0
     bottom = min(-1.0, float(finite.min()) * 2) if finite.size else -1.0
     ax.set_ylim(bottom, top)
-    ax.set_xlim(0, MAX_EPISODE_STEPS)
+    # the steps the figure shows, not the episode limit: a 25-step episode drawn on 200 steps
+    # is a sliver under the legend (held steps after a stop are unscored, NaN)
+    scored = np.flatnonzero(np.isfinite(ratio))
+    last = max([int(scored[-1]) if scored.size else 0, stop, *steps]
+               + ([harm] if harm is not None else []))
+    ax.set_xlim(0, min(MAX_EPISODE_STEPS, max(10, int(last * 1.1) + 1)))
     ax.set_xlabel("step")
     ax.set_ylabel("score ÷ threshold (1 = stop)")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3)
     ax.set_title(unguarded_outcome, fontsize=9)
     fig.suptitle(title)
     fig.tight_layout()
