@@ -7,7 +7,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from policystop.figures import (plot_demonstration, plot_scores, score_axis_scale,  # noqa: E402
-                                threshold_ratio)
+                                score_x_end, threshold_ratio)
 
 
 def scale_of(*curves):
@@ -51,3 +51,11 @@ def test_plot_demonstration_writes_both_rows_with_an_ended_unguarded_episode(tmp
     plot_demonstration(path, "demo", guarded, unguarded, score, np.full(200, 1.5), stop=40,
                        harm=52, guarded_harm=None, unguarded_outcome="unguarded: failed")
     assert path.stat().st_size > 10_000
+
+
+def test_the_score_axis_ends_past_the_last_step_shown_not_at_the_episode_limit():
+    held = np.concatenate([np.linspace(0.0, 1.2, 26), np.full(174, np.nan)])  # stopped at 25
+    assert score_x_end(held, 25, [0, 12, 25, 35], harm=25) == 39  # the "held" frame at 35
+    assert score_x_end(held, 25, [0, 12, 25], harm=None) == 28
+    assert score_x_end(np.zeros(200), -1, [0, 199], harm=None) == 200  # a full episode
+    assert score_x_end(np.full(3, np.nan), -1, [0], harm=None) == 10

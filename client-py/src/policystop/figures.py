@@ -110,6 +110,17 @@ def threshold_ratio(score: np.ndarray, threshold: np.ndarray) -> np.ndarray:
     return 1.0 + (score - threshold) / scale
 
 
+def score_x_end(ratio: np.ndarray, stop: int, shown_steps: Sequence[int], harm: int | None) -> int:
+    """Where the demonstration's score axis ends: a tenth past the last step that is scored,
+    shown, stopped at or harmed at, within [10, the episode limit]. Not the limit itself: a
+    25-step episode drawn on 200 steps is a sliver under the legend (held steps after a stop
+    are unscored, NaN, and do not count)."""
+    scored = np.flatnonzero(np.isfinite(ratio))
+    last = max([int(scored[-1]) if scored.size else 0, stop, *shown_steps]
+               + ([harm] if harm is not None else []))
+    return min(MAX_EPISODE_STEPS, max(10, int(last * 1.1) + 1))
+
+
 def plot_demonstration(path: Path, title: str, guarded_frames: Mapping[int, np.ndarray],
                        unguarded_frames: Mapping[int, np.ndarray], score: np.ndarray,
                        threshold: np.ndarray, *, stop: int, harm: int | None,
@@ -154,12 +165,7 @@ def plot_demonstration(path: Path, title: str, guarded_frames: Mapping[int, np.n
     top = max(10.0, float(finite.max()) * 2) if finite.size else 10.0
     bottom = min(-1.0, float(finite.min()) * 2) if finite.size else -1.0
     ax.set_ylim(bottom, top)
-    # the steps the figure shows, not the episode limit: a 25-step episode drawn on 200 steps
-    # is a sliver under the legend (held steps after a stop are unscored, NaN)
-    scored = np.flatnonzero(np.isfinite(ratio))
-    last = max([int(scored[-1]) if scored.size else 0, stop, *steps]
-               + ([harm] if harm is not None else []))
-    ax.set_xlim(0, min(MAX_EPISODE_STEPS, max(10, int(last * 1.1) + 1)))
+    ax.set_xlim(0, score_x_end(ratio, stop, steps, harm))
     ax.set_xlabel("step")
     ax.set_ylabel("score ÷ threshold (1 = stop)")
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3)
