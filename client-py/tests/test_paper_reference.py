@@ -108,6 +108,14 @@ def test_the_elapsed_steps_baseline_is_listed_under_the_auroc_table_only():
     assert [t.met for t in compare(evaluation, "feeding").targets] == [False, False]
 
 
+def test_each_row_names_the_papers_method_or_says_it_is_not_in_the_paper():
+    evaluation = evaluation_with({k: [0.6] * 6 for k in (*KINDS, "force_forecast")})
+    text = comparison_markdown(evaluation, compare(evaluation, "feeding"))
+    assert text.count("| wm_mvt_flow (WM MVT-Flow) | 0.60 / 0.") == 1
+    assert text.count("| force_forecast (not in the paper) | 0.60 | ") == 1  # AUROC
+    assert text.count("| force_forecast (not in the paper) | 0.50 | ") == 1  # FPR@TPR95
+
+
 def evaluation_with_scores(scores: dict[str, np.ndarray], labels: np.ndarray) -> Evaluation:
     """An evaluation whose tables come from per-episode milestone scores [E, 6] per kind."""
     evaluation = Evaluation(test_store="test.zarr", n_episodes=len(labels),
