@@ -239,7 +239,8 @@ def comparison_markdown(evaluation: Evaluation, comparison: Comparison) -> str:
             reference = paper.get(kind)
             cells = [f"{fmt(v)} / {paper_fmt(reference[column][i])}" if reference else fmt(v)
                      for i, v in enumerate(values)]
-            lines.append(f"| {kind} ({PAPER_METHOD.get(kind, 'not in the paper')}) | " + " | ".join(cells) + " |")
+            name = PAPER_METHOD.get(kind, "not in the paper")
+            lines.append(f"| {kind} ({name}) | " + " | ".join(cells) + " |")
         baseline = evaluation.elapsed_steps_auroc.get("failure")
         if metric == "auroc" and baseline is not None:
             lines.append("| elapsed steps (our baseline: the step count as the score) | "

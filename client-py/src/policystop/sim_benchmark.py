@@ -1,6 +1,7 @@
-"""How well the simulated tasks and their demonstrators (scripted, or a PPO expert) serve the pipeline: demonstrator success,
-env speed, demonstration length, the time to collect 1000 demonstrations, and how often the
-demonstrator itself crosses the safety limits that the rollouts are labelled by.
+"""How well the simulated tasks and their demonstrators (scripted, or a PPO expert) serve the
+pipeline: demonstrator success, env speed, demonstration length, the time to collect 1000
+demonstrations, and how often the demonstrator itself crosses the safety limits that the
+rollouts are labelled by.
 
     benchmark_tasks(tasks, seeds, seed_start=0, workers=2, expert_model=None)
         -> iterator of TaskBenchmark

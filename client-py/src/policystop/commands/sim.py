@@ -115,9 +115,10 @@ def sim_benchmark_command(args: argparse.Namespace) -> int:
 
         if len(tasks) != 1:
             raise SystemExit("--expert-model needs the one --task its expert was trained on")
-        if trained_task(args.expert_model) not in (None, tasks[0]):
-            raise SystemExit(f"--expert-model {args.expert_model} was trained on "
-                             f"{trained_task(args.expert_model)}, not {tasks[0]}")
+        trained_on = trained_task(args.expert_model)
+        if trained_on not in (None, tasks[0]):
+            raise SystemExit(f"--expert-model {args.expert_model} was trained on {trained_on}, "
+                             f"not {tasks[0]}")
         expert_model = str(args.expert_model.resolve())
     all_ok = True
     for bench in benchmark_tasks(tasks, args.seeds, args.seed_start, args.workers, expert_model):
