@@ -46,7 +46,7 @@ COMBINATION=force_forecast_or_envelope
 if [ ! -d "$OUT/models/$COMBINATION" ]; then
   rm -rf "$OUT/$COMBINATION.tmp"
   "$PY" -m policystop.cli combine --detector "$OUT/models/force_forecast" \
-      --envelope "$OUT/models/envelope" --out "$OUT/$COMBINATION.tmp"
+      --partner "$OUT/models/envelope" --out "$OUT/$COMBINATION.tmp"
   "$PY" -m policystop.cli calibrate --bundles "$OUT/$COMBINATION.tmp" --episodes "$OUT/calib.zarr" \
       --source demonstrations --alpha 0.1
   mv "$OUT/$COMBINATION.tmp" "$OUT/models/$COMBINATION"

@@ -15,6 +15,10 @@ prints:
 - at the calibrated thresholds: unsafe rollouts stopped before harm, failures stopped before the
   failure shows, failures stopped before step 100.
 
+With `--pairs force_forecast+mlp_ensemble,...` it evaluates combinations instead, as the benchmark
+makes them (each component with the preset's config for the task, alpha split between them), each
+pair beside its components alone at alpha.
+
 The test rollouts are never read. The thresholds come from the same rollouts' safe successes, so
 the false stops printed here are optimistic; the positives' numbers are not (no positive sets a
 threshold). The criterion is the mean time-matched AUROC, except for the kinds that look ahead
@@ -32,9 +36,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from policystop.calibrate import functional_conformal
+from policystop.benchmark.presets import PRESETS
+from policystop.calibrate import alpha_split, functional_conformal
 from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
+from policystop.detectors.combination import EPS
+from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
 from policystop.policy.labels import normal_mask
@@ -61,26 +68,29 @@ VARIANTS = {
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 
 
-def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
-                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
+def fit_and_score(kind: str, config: dict, train: list, val: list, episodes: list,
+                  seed: int, dynamics: list, epochs_scale: float) -> tuple[list[np.ndarray], float]:
+    """`kind` with `config` fitted on the demonstrations (and the dynamics rollouts where
+    `config["rollouts"]`), its aggregated prefix scores of `episodes`, and the seconds taken."""
     started = time.perf_counter()
     settings = {k: v for k, v in config.items() if k != "rollouts"}
     detector = make_detector(kind, epochs_scale=epochs_scale, **settings)
     detector.fit(train, val, seed=seed, dynamics=dynamics if config.get("rollouts") else ())
-    episodes = [Trajectory.of(e) for e in rollouts]
     scores = score_episodes(detector.module, episodes, detector.aggregation,
                             plan_steps=detector.plan_steps)
+    return scores, round(time.perf_counter() - started, 1)
+
+
+def outcomes(scores: list[np.ndarray], thresholds, rollouts: EpisodeStore) -> dict:
+    """What the calibrated stops do on the rollouts, and the scores' time-matched AUROC."""
     failures = np.asarray(rollouts.meta("failure"), dtype=bool)
     normal = normal_mask(failures, np.asarray(rollouts.meta("unsafe"), dtype=bool))
-    calibration = functional_conformal([s for s, n in zip(scores, normal) if n], alpha,
-                                       detector.config.horizon, "rollouts", seed=seed)
-    stops = stop_steps(scores, calibration.thresholds)
+    stops = stop_steps(scores, thresholds)
     harm_at, visible_at = ground_truth_events(rollouts, failures)
     harm, shown = lead_times(stops, harm_at), lead_times(stops, visible_at)
     matched = time_matched_metrics(scores, failures)
     in_range = [m.auroc for m in matched if 20 <= m.milestone <= 100 and m.auroc is not None]
     return {
-        "kind": kind, "config": config, "seconds": round(time.perf_counter() - started, 1),
         "time_matched_auroc": {m.milestone: m.auroc for m in matched},
         "criterion_mean_time_matched_auroc_20_100": float(np.mean(in_range)) if in_range else None,
         "unsafe": harm.n_events, "unsafe_stopped_before_harm": harm.n_stopped_before,
@@ -90,6 +100,58 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
         "safe_successes_stopped": int(sum(1 for s, n in zip(stops, normal) if n and s >= 0)),
         "safe_successes": int(normal.sum()),
     }
+
+
+def safe_scores(scores: list[np.ndarray], rollouts: EpisodeStore) -> list[np.ndarray]:
+    """The scores of the safe successes: the benchmark's calibration population."""
+    normal = normal_mask(np.asarray(rollouts.meta("failure"), dtype=bool),
+                         np.asarray(rollouts.meta("unsafe"), dtype=bool))
+    return [s for s, n in zip(scores, normal) if n]
+
+
+def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
+                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
+    episodes = [Trajectory.of(e) for e in rollouts]
+    scores, seconds = fit_and_score(kind, config, train, val, episodes, seed, dynamics,
+                                    epochs_scale)
+    calibration = functional_conformal(safe_scores(scores, rollouts), alpha, MAX_EPISODE_STEPS,
+                                       "rollouts", seed=seed)
+    return {"kind": kind, "config": config, "seconds": seconds,
+            **outcomes(scores, calibration.thresholds, rollouts)}
+
+
+def evaluate_pair(pair: tuple[str, str], configs: dict[str, dict], train: list, val: list,
+                  rollouts: EpisodeStore, alpha: float, seed: int, dynamics: list,
+                  epochs_scale: float, fitted: dict) -> list[dict]:
+    """The combination `detector OR partner` as the benchmark makes it: each component fitted
+    with its preset config, calibrated at alpha/2 on the safe successes (`calibrate.alpha_split`,
+    as `policystop calibrate` does a combination bundle) and the score of
+    `detectors.combination.EitherScorer` (the larger excess over a component's threshold, stop
+    at > 0); and each component alone at alpha, for comparison. `fitted` keeps each kind's
+    scores between pairs (a kind in two pairs is fitted once)."""
+    episodes = [Trajectory.of(e) for e in rollouts]
+    for kind in pair:
+        if kind not in fitted:
+            fitted[kind] = fit_and_score(kind, configs[kind], train, val, episodes, seed,
+                                         dynamics, epochs_scale)
+    scored = {kind: fitted[kind] for kind in pair}
+    results = []
+    for kind, (scores, seconds) in scored.items():
+        calibration = functional_conformal(safe_scores(scores, rollouts), alpha,
+                                           MAX_EPISODE_STEPS, "rollouts", seed=seed)
+        results.append({"kind": kind, "config": configs[kind], "seconds": seconds,
+                        **outcomes(scores, calibration.thresholds, rollouts)})
+    components = [scored[kind][0] for kind in pair]
+    calibrations = alpha_split([safe_scores(s, rollouts) for s in components], alpha,
+                               MAX_EPISODE_STEPS, "rollouts", seed=seed)
+    thresholds = [np.asarray(c.thresholds) for c in calibrations]
+    excess = lambda s, thr: (s - thr[:len(s)]) / np.maximum(np.abs(thr[:len(s)]), EPS)  # noqa: E731
+    either = [np.maximum(excess(a, thresholds[0]), excess(b, thresholds[1]))
+              for a, b in zip(*components)]
+    results.append({"kind": "_or_".join(pair), "config": {k: configs[k] for k in pair},
+                    "seconds": sum(scored[k][1] for k in pair),
+                    **outcomes(either, np.zeros(MAX_EPISODE_STEPS), rollouts)})
+    return results
 
 
 def criterion(kind: str, result: dict, alpha: float) -> tuple:
@@ -104,6 +166,28 @@ def criterion(kind: str, result: dict, alpha: float) -> tuple:
     return (within, result["unsafe_stopped_before_harm"], auroc)
 
 
+def print_result(result: dict) -> None:
+    auroc = " ".join("  –  " if v is None else f"{v:.3f}"
+                     for v in result["time_matched_auroc"].values())
+    print(f"{result['kind']:14s} {json.dumps(result['config']):70s} time-matched {auroc}  "
+          f"mean {result['criterion_mean_time_matched_auroc_20_100'] or float('nan'):.3f}  "
+          f"unsafe before harm {result['unsafe_stopped_before_harm']}/{result['unsafe']}  "
+          f"failures before shown {result['failures_stopped_before_shown']}/"
+          f"{result['failures']}, by 100 {result['failures_stopped_before_step_100']}  "
+          f"safe successes stopped {result['safe_successes_stopped']}/"
+          f"{result['safe_successes']}", flush=True)
+
+
+def write_results(args: argparse.Namespace, results: list[dict]) -> None:
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"workdir": str(args.workdir), "task": args.task,
+                                        "alpha": args.alpha, "seed": args.seed,
+                                        "epochs_scale": args.epochs_scale,
+                                        "milestones": list(MILESTONES), "variants": results},
+                                       indent=2) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", required=True, type=Path)
@@ -116,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--configs", type=json.loads, metavar="JSON",
                         help="a JSON list of variants to run (with one kind) instead of its table, "
                              "e.g. '[{\"rollouts\": true, \"target\": \"safety_margin\"}]'")
+    parser.add_argument("--pairs", metavar="A+B,...",
+                        help="combinations to evaluate instead of variants, e.g. "
+                             "force_forecast+mlp_ensemble: each component with --preset's config "
+                             "for the task, alpha split between them")
+    parser.add_argument("--preset", default="small", choices=sorted(PRESETS),
+                        help="whose per-task detector configs the --pairs components take")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
@@ -130,6 +220,23 @@ def main(argv: list[str] | None = None) -> int:
     rollouts = EpisodeStore(root / "calibration.zarr")
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     results = []
+    if args.pairs:
+        preset, fitted = PRESETS[args.preset], {}
+        for pair in (tuple(p.split("+")) for p in args.pairs.split(",")):
+            if len(pair) != 2:
+                parser.error(f"--pairs: {'+'.join(pair)} is not two kinds joined by +")
+            # the benchmark's config of each component, learning from the rollouts if it can
+            configs = {kind: {**preset.detector_config(args.task, kind),
+                              **({"rollouts": True} if dynamics and make_detector(
+                                  kind).learns_dynamics else {})} for kind in pair}
+            for result in evaluate_pair(pair, configs, train, val, rollouts, args.alpha,
+                                        args.seed, dynamics, args.epochs_scale, fitted):
+                if result["kind"] in pair and any(r["kind"] == result["kind"] for r in results):
+                    continue  # a component alone, printed with an earlier pair
+                results.append(result)
+                print_result(result)
+        write_results(args, results)
+        return 0
     for kind in args.kinds.split(","):
         for config in VARIANTS[kind] if args.configs is None else args.configs:
             if config.get("rollouts") and not dynamics:
@@ -137,27 +244,12 @@ def main(argv: list[str] | None = None) -> int:
             result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed,
                                       dynamics, args.epochs_scale)
             results.append(result)
-            auroc = " ".join("  –  " if v is None else f"{v:.3f}"
-                             for v in result["time_matched_auroc"].values())
-            print(f"{kind:14s} {json.dumps(config):70s} time-matched {auroc}  "
-                  f"mean {result['criterion_mean_time_matched_auroc_20_100'] or float('nan'):.3f}  "
-                  f"unsafe before harm {result['unsafe_stopped_before_harm']}/{result['unsafe']}  "
-                  f"failures before shown {result['failures_stopped_before_shown']}/"
-                  f"{result['failures']}, by 100 {result['failures_stopped_before_step_100']}  "
-                  f"safe successes stopped {result['safe_successes_stopped']}/"
-                  f"{result['safe_successes']}",
-                  flush=True)
+            print_result(result)
     for kind in args.kinds.split(","):
         best = max((r for r in results if r["kind"] == kind),
                    key=lambda r: criterion(kind, r, args.alpha))
         print(f"selected {kind}: {json.dumps(best['config'])}")
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"workdir": str(args.workdir), "task": args.task,
-                                        "alpha": args.alpha, "seed": args.seed,
-                                        "epochs_scale": args.epochs_scale,
-                                        "milestones": list(MILESTONES), "variants": results},
-                                       indent=2) + "\n")
+    write_results(args, results)
     return 0
 
 

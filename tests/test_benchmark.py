@@ -18,7 +18,7 @@ from policystop.calibrate import false_stop_limit
 from policystop.data import EpisodeStore
 
 KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, the two forecasts
-DETECTORS = PRESETS["smoke"].detectors  # the kinds, then the combination
+DETECTORS = PRESETS["smoke"].detectors("feeding")  # the kinds, then the combination
 COMBINATION = "force_forecast_or_envelope"
 
 

@@ -18,7 +18,7 @@ threshold of its step. The band is only the thresholds' shape, fitted on episode
 changes no guarantee. sigma_t is floored at 1e-3 x its median over steps so that a step where all
 scores agree cannot make every threshold infinite.
 
-A combination bundle (`detectors.combination`, kind `either`: detector OR envelope) is calibrated
+A combination bundle (`detectors.combination`, kind `either`: detector OR partner) is calibrated
 by the alpha split (`calibrate_alpha_split`): each component gets functional conformal thresholds
 at alpha/2 on the same episodes, so by the union bound a new success is stopped with probability
 <= alpha/2 + alpha/2.
@@ -173,6 +173,20 @@ def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory
     return calibration
 
 
+def alpha_split(component_scores: Sequence[Sequence[np.ndarray]], alpha: float, horizon: int,
+                source: str, band_fraction: float = 0.5, seed: int = 0) -> list[Calibration]:
+    """Each component's functional conformal calibration at alpha/2 on the same episodes' scores
+    (its own seeded split: seed, seed + 1, ...), the band giving up episodes where the default
+    split leaves too few conformal ones (`conformal_first_split`)."""
+    half = alpha / 2
+    calibrations = []
+    for i, scores in enumerate(component_scores):
+        n_band, _ = conformal_first_split(len(scores), half, band_fraction)
+        calibrations.append(functional_conformal(scores, half, horizon, source, band_fraction,
+                                                 seed + i, n_band=n_band))
+    return calibrations
+
+
 def calibrate_alpha_split(directory: str | os.PathLike, module, manifest: Manifest,
                           episodes: Sequence[Trajectory], alpha: float, source: str,
                           band_fraction: float = 0.5, seed: int = 0) -> Calibration:
@@ -191,12 +205,7 @@ def calibrate_alpha_split(directory: str | os.PathLike, module, manifest: Manife
     if not isinstance(components, list) or len(components) != len(scores):
         raise CalibrationError(f"{directory}: a combination's manifest must list its "
                                f"{len(scores)} components under training.components")
-    half = alpha / 2
-    calibrations = []
-    for i, component_scores in enumerate(scores):
-        n_band, _ = conformal_first_split(len(episodes), half, band_fraction)
-        calibrations.append(functional_conformal(component_scores, half, manifest.max_horizon,
-                                                 source, band_fraction, seed + i, n_band=n_band))
+    calibrations = alpha_split(scores, alpha, manifest.max_horizon, source, band_fraction, seed)
     with torch.no_grad():
         for name, calibration in zip(("thresholds_a", "thresholds_b"), calibrations):
             getattr(module, name).copy_(torch.tensor(calibration.thresholds, dtype=torch.float32))

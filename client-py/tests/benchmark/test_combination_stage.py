@@ -3,20 +3,43 @@ alpha and calibration episodes, skipped when done, redone when a component's mod
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import pytest
 from synthetic_episodes import episodes
 
 from policystop.benchmark.pipeline import prepare_combinations, train_detectors
-from policystop.benchmark.presets import PRESETS, BenchmarkConfig
+from policystop.benchmark.presets import (FORCE_FORECAST_OR_ENVELOPE, PRESETS,
+                                         BenchmarkConfig, Combination)
 from policystop.benchmark.stages import TaskPaths
 from policystop.bundle import load_bundle, read_manifest
 from policystop.data import Episode, EpisodeWriter
 from policystop.detectors import make_detector
+from policystop.envs.registry import TASKS
 
 
 def test_every_preset_serves_the_combination_after_its_components():
     for preset in PRESETS.values():
-        assert preset.detectors[-1] == "force_forecast_or_envelope"
-        assert {"force_forecast", "envelope"} <= set(preset.kinds)
+        for task in TASKS:
+            served = preset.detectors(task)
+            assert served[:len(preset.kinds)] == preset.kinds
+            assert "force_forecast_or_envelope" in served[len(preset.kinds):]
+        assert {"force_forecast", "envelope", "cnn_ensemble"} <= set(preset.kinds)
+        # the partner chosen on Arm Manipulation's validation rollouts, there only
+        assert "force_forecast_or_cnn_ensemble" in preset.detectors("arm_manipulation")
+        assert "force_forecast_or_cnn_ensemble" not in preset.detectors("feeding")
+
+
+def test_a_combination_for_some_tasks_is_served_on_those_only():
+    pair = Combination("force_forecast_or_mlp_ensemble", "force_forecast", "mlp_ensemble",
+                       tasks=("arm_manipulation",))
+    preset = replace(PRESETS["smoke"], combinations=(FORCE_FORECAST_OR_ENVELOPE, pair))
+    assert preset.detectors("arm_manipulation")[-2:] == (
+        "force_forecast_or_envelope", "force_forecast_or_mlp_ensemble")
+    assert preset.detectors("feeding")[-1] == "force_forecast_or_envelope"
+    assert pair not in preset.combinations_for("feeding")
+    with pytest.raises(ValueError, match="components"):
+        replace(preset, kinds=tuple(k for k in preset.kinds if k != "mlp_ensemble"))
 
 
 def test_the_combination_stage_calibrates_like_the_kinds_and_resumes(tmp_path, capsys):

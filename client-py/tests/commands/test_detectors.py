@@ -79,7 +79,7 @@ def test_combine_then_calibrate_a_models_dir_with_a_combination(tmp_path, capsys
     either = models / "phase_novelty_or_envelope"
     capsys.readouterr()
     assert run(["combine", "--detector", str(models / "phase_novelty"),
-                "--envelope", str(models / "envelope"), "--out", str(either)]) == 0
+                "--partner", str(models / "envelope"), "--out", str(either)]) == 0
     (printed,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert printed["kind"] == "either"
     assert [c["name"] for c in printed["components"]] == ["phase_novelty", "envelope"]

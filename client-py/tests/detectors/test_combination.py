@@ -172,7 +172,7 @@ def test_combine_writes_an_uncalibrated_bundle_naming_its_components(trained, tm
     assert [(c["role"], c["name"], c["kind"], c["module_sha256"])
             for c in manifest.training["components"]] == [
         (role, kind, kind, read_manifest(tmp_path / kind).module_sha256)
-        for role, kind in (("detector", "phase_novelty"), ("envelope", "envelope"))]
+        for role, kind in (("detector", "phase_novelty"), ("partner", "envelope"))]
 
 
 def test_alpha_split_holds_on_exchangeable_episodes(tmp_path):

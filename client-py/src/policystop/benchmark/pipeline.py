@@ -196,10 +196,10 @@ def prepare_combinations(paths: TaskPaths, config: BenchmarkConfig) -> None:
     from policystop.detectors.combination import combine_bundles
 
     preset = config.preset
-    for combination in preset.combinations:
+    for combination in preset.combinations_for(paths.task):
         def combine_and_calibrate(combination: Combination = combination) -> None:
             _, calibration = detector_episodes(paths, config)
-            combine_bundles(paths.bundle(combination.detector), paths.bundle(combination.envelope),
+            combine_bundles(paths.bundle(combination.detector), paths.bundle(combination.partner),
                             paths.bundle(combination.name))
             calibrate_bundle(paths.bundle(combination.name), calibration, preset.alpha,
                              preset.calibration_source, seed=config.seed)
@@ -256,7 +256,7 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
     from policystop.paper_reference import write_comparison
 
     preset, task, token = config.preset, paths.task, config.token
-    names = [paths.bundle(k).name for k in preset.detectors]
+    names = [paths.bundle(k).name for k in preset.detectors(task)]
     task_report = config.report / task
     with StopCheckClient(server, token=token) as client:
         log(f"{task}: ScoreEpisodes on {paths.test}")
@@ -267,7 +267,7 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
     unguarded = EpisodeStore(paths.test)
     seeds = [int(s) for s in unguarded.meta("seed")[:preset.guard_episodes]]
     rows = []
-    for kind in preset.detectors:
+    for kind in preset.detectors(task):
         settings = GuardSettings(server=server, detector=paths.bundle(kind).name, token=token)
         Stage(paths, f"guard-{kind}", {"seeds": seeds, "server_bundle": bundle_hash(paths.bundle(kind))},
               [paths.guarded(kind)]).run(lambda settings=settings, kind=kind: guarded_rollouts(
@@ -275,7 +275,7 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
         rows.append(deployment_row(settings.detector, EpisodeStore(paths.guarded(kind)), unguarded,
                                    calibrations[settings.detector]))
     write_deployment(rows, task_report)
-    demonstration_figure(paths, preset.detectors, server, task_report, token)
+    demonstration_figure(paths, preset.detectors(task), server, task_report, token)
     demos = EpisodeStore(paths.demos)
     return {"evaluation": evaluation_summary(evaluation), "deployment": [asdict(r) for r in rows],
             "paper_comparison": asdict(comparison),

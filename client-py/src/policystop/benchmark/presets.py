@@ -20,22 +20,34 @@ STAGE_GROUPS = ("all", "policy", "prepare", "evaluate")
 
 @dataclass(frozen=True)
 class Combination:
-    """A served bundle that stops when `detector` OR `envelope` (two of the preset's kinds) would,
+    """A served bundle that stops when `detector` OR `partner` (two of the preset's kinds) would,
     made from their bundles and calibrated with alpha split between them
-    (`detectors.combination`, docs/bundle-format.md)."""
+    (`detectors.combination`, docs/bundle-format.md). `tasks`: where it is made (None: every
+    task), for a partner chosen on one task's validation rollouts."""
 
     name: str
     detector: str
-    envelope: str
+    partner: str
+    tasks: tuple[str, ...] | None = None
 
     @property
     def components(self) -> tuple[str, str]:
-        return self.detector, self.envelope
+        return self.detector, self.partner
+
+    def applies_to(self, task: str) -> bool:
+        return self.tasks is None or task in self.tasks
 
 
 # The deployable pair: the force forecast stops before impacts, the envelope whatever else leaves
 # the demonstrations' band (a stall, a spill, a drift that touches nobody)
 FORCE_FORECAST_OR_ENVELOPE = Combination("force_forecast_or_envelope", "force_forecast", "envelope")
+# On Arm Manipulation the force forecast stops harm, not the failures that hurt nobody; the CNN
+# ensemble stops those. Chosen among the envelope, MLP and CNN partners on the validation
+# rollouts (embedded default, alpha 0.1: 29 of 53 unsafe stopped before harm and 100 of 113
+# failures by step 100, against the envelope's 27 and 41; scripts/detector_variants.py --pairs,
+# docs/results/stop-before-harm.md). Our task only, as the safety margin.
+FORCE_FORECAST_OR_CNN_ARM = Combination("force_forecast_or_cnn_ensemble", "force_forecast",
+                                        "cnn_ensemble", tasks=("arm_manipulation",))
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,7 @@ class Preset:
                               "tranad", "envelope", "phase_novelty", "plan_forecast",
                               "force_forecast")
     # made and calibrated after their components; evaluated and guarded like the kinds
-    combinations: tuple[Combination, ...] = (FORCE_FORECAST_OR_ENVELOPE,)
+    combinations: tuple[Combination, ...] = (FORCE_FORECAST_OR_ENVELOPE, FORCE_FORECAST_OR_CNN_ARM)
 
     def __post_init__(self) -> None:
         for c in self.combinations:
@@ -83,10 +95,12 @@ class Preset:
         """The fields of `kind`'s config that differ from its defaults on `task`."""
         return self.detector_overrides.get(task, {}).get(kind, {})
 
-    @property
-    def detectors(self) -> tuple[str, ...]:
-        """Every served detector's name within a task: the kinds, then the combinations."""
-        return self.kinds + tuple(c.name for c in self.combinations)
+    def combinations_for(self, task: str) -> tuple[Combination, ...]:
+        return tuple(c for c in self.combinations if c.applies_to(task))
+
+    def detectors(self, task: str) -> tuple[str, ...]:
+        """Every served detector's name on `task`: the kinds, then its combinations."""
+        return self.kinds + tuple(c.name for c in self.combinations_for(task))
 
 
 def per_task(values: dict) -> dict:

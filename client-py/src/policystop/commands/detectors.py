@@ -2,7 +2,7 @@
 
     policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0 \
         --dynamics rollouts.zarr
-    policystop combine --detector models/feeding/force_forecast --envelope models/feeding/envelope \
+    policystop combine --detector models/feeding/force_forecast --partner models/feeding/envelope \
         --out models/feeding/force_forecast_or_envelope
     policystop calibrate --bundles models/feeding/ --episodes held-out.zarr --source demonstrations
 """
@@ -46,10 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.set_defaults(func=train_detectors_command)
 
     combine = subparsers.add_parser(
-        "combine", help="one bundle that stops when a detector OR the envelope would "
+        "combine", help="one bundle that stops when a detector OR its partner would "
                         "(uncalibrated; `calibrate` splits alpha between the two)")
     combine.add_argument("--detector", required=True, help="the detector's bundle (it must stream)")
-    combine.add_argument("--envelope", required=True, help="the envelope's bundle")
+    combine.add_argument("--partner", required=True,
+                         help="the partner's bundle (the envelope, or another kind that streams)")
     combine.add_argument("--out", required=True, help="the combination's bundle directory")
     combine.set_defaults(func=combine_command)
 
@@ -159,7 +160,7 @@ def chance_summary(name: str | None, calibration: Calibration) -> dict:
 
 
 def combine_command(args: argparse.Namespace) -> int:
-    path = combine_bundles(args.detector, args.envelope, args.out)
+    path = combine_bundles(args.detector, args.partner, args.out)
     manifest = read_manifest(path)
     print(json.dumps(dict(bundle=str(path), kind=manifest.kind,
                           components=manifest.training["components"])), flush=True)

@@ -1,10 +1,11 @@
-"""Detector OR envelope: one bundle that stops when either of two calibrated components would.
+"""Detector OR partner: one bundle that stops when either of two calibrated components would.
 
-A learned detector and the physical envelope see different things (a novel motion, a force out
-of bounds); a deployment wants both, behind one StopCheck stream and one false-stop guarantee.
-`EitherScorer` holds the two exported component modules (each a streaming bundle module, loaded
-from its bundle) and their per-step thresholds `thresholds_a` (the detector) and `thresholds_b`
-(the envelope). Its raw score of the prefix 0..=t is
+Two kinds can see different things (a forecast harm and a novel motion, a novel motion and a
+force out of the demonstrations' band); a deployment wants both, behind one StopCheck stream and
+one false-stop guarantee. `EitherScorer` holds the two exported component modules (each a
+streaming bundle module, loaded from its bundle) and their per-step thresholds `thresholds_a`
+(the detector) and `thresholds_b` (its partner: the envelope, or another kind). Its raw score of
+the prefix 0..=t is
 
     r_t = max over the components of (A_t - thr_t) / max(|thr_t|, EPS)
 
@@ -41,7 +42,7 @@ from policystop.detectors.common import Trajectory, pad_episodes
 
 KIND = "either"
 EPS = 1e-6  # a threshold of about 0 scales the excess by 1/EPS instead of dividing by zero
-ROLES = ("detector", "envelope")  # component a, component b
+ROLES = ("detector", "partner")  # component a, component b
 
 
 def _stream_spec(module: nn.Module, role: str) -> Tuple[int, int]:
@@ -154,12 +155,12 @@ def component_entry(role: str, directory: Path, manifest: Manifest) -> dict[str,
             "module_sha256": manifest.module_sha256, "aggregation": manifest.aggregation}
 
 
-def combine_bundles(detector: str | os.PathLike, envelope: str | os.PathLike,
+def combine_bundles(detector: str | os.PathLike, partner: str | os.PathLike,
                     out: str | os.PathLike) -> Path:
     """Writes the uncalibrated combination bundle `out` of the two component bundles (their
     modules are copied into it; `policystop calibrate` then sets its thresholds)."""
     loaded = []
-    for role, directory in zip(ROLES, (Path(detector), Path(envelope))):
+    for role, directory in zip(ROLES, (Path(detector), Path(partner))):
         module, manifest = load_bundle(directory)
         if manifest.kind == KIND:
             raise BundleError(f"{directory}: a combination cannot be a component")
@@ -175,7 +176,7 @@ def combine_bundles(detector: str | os.PathLike, envelope: str | os.PathLike,
     manifest = Manifest(kind=KIND, obs_dim=manifest_a.obs_dim, act_dim=manifest_a.act_dim,
                         max_horizon=manifest_a.max_horizon, aggregation="instantaneous",
                         plan_steps=max(manifest_a.plan_steps, manifest_b.plan_steps),
-                        training={"combination": "detector OR envelope, alpha split",
+                        training={"combination": "detector OR partner, alpha split",
                                   "components": [component_entry(role, directory, manifest)
                                                  for role, directory, _, manifest in loaded]})
     return write_bundle(out, torch.jit.script(scorer.eval()), manifest)
