@@ -4,11 +4,12 @@ alpha and calibration episodes, skipped when done, redone when a component's mod
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 from synthetic_episodes import episodes
 
-from policystop.benchmark.pipeline import prepare_combinations, train_detectors
+from policystop.benchmark.pipeline import detector_stage, prepare_combinations, train_detectors
 from policystop.benchmark.presets import (FORCE_FORECAST_OR_ENVELOPE, PRESETS,
                                          BenchmarkConfig, Combination)
 from policystop.benchmark.stages import TaskPaths
@@ -79,3 +80,13 @@ def test_the_combination_stage_calibrates_like_the_kinds_and_resumes(tmp_path, c
     _, remade = load_bundle(bundle)
     assert remade.training["components"][1]["module_sha256"] == read_manifest(
         paths.bundle("envelope")).module_sha256
+
+
+def test_a_kind_whose_module_changed_is_retrained():
+    """A stage record holds the kind's config, not its code: a kind whose exported module now
+    computes differently (the force forecast's float64 scoring) says so in its stage's
+    parameters, so a workdir made before retrains it; the others' records stay valid."""
+    config = BenchmarkConfig(preset_name="smoke", workdir=Path("unused"))
+    paths = TaskPaths(config.workdir / "feeding", config.models, "feeding")
+    assert detector_stage(paths, config, "force_forecast").params["module_version"] == 2
+    assert "module_version" not in detector_stage(paths, config, "envelope").params

@@ -171,3 +171,32 @@ def test_a_stored_rollout_brings_its_signals_and_a_demonstration_none(tmp_path):
     assert sorted(rollout.signals) == sorted(signals)
     np.testing.assert_array_equal(rollout.signals["force_on_human"], np.arange(5.0))
     assert Trajectory.of(EpisodeStore(tmp_path / "demos.zarr")[0]).signals is None
+
+
+def test_a_step_alone_scores_as_the_whole_episode_does(demos):
+    """The server streams `score_step` one step at a time and refuses a bundle whose streamed
+    scores leave `forward`'s by more than 1e-5 (1 + |score|) on its warm-up input. In float32 the
+    two shapes' matrix products sum in different orders: a forecaster trained at the paper's 600
+    epochs left them 2e-5 apart and was refused. Larger weights make the same cancellation here
+    (float32: 7e-7 apart); the check is a hundred times the server's."""
+    train, val = demos
+    detector = make_detector("force_forecast", plan_steps=4, epochs=1)
+    detector.fit(train, val, seed=0, dynamics=pushing_rollouts(seed=30, n=10))
+    module = detector.module
+    with torch.no_grad():
+        for parameter in module.model.parameters():
+            parameter.mul_(1.5)
+    generator = torch.Generator().manual_seed(5)
+    steps, act_width = 200, module.scaler.act_offset.shape[0] * (1 + module.plan_steps)
+    obs = torch.rand(1, steps, train[0].obs.shape[1], generator=generator) * 2 - 1
+    act = torch.rand(1, steps, act_width, generator=generator) * 2 - 1
+    with torch.no_grad():
+        expected = module(obs, act, torch.tensor([steps]))[0]
+        padded_obs = torch.cat([obs[:, :1], obs], dim=1)  # the row before step 0 is padding
+        padded_act = torch.cat([act[:, :1], act], dim=1)
+        streamed = torch.stack([module.score_step(torch.zeros(1, 1), padded_obs[:, k:k + 2],
+                                                  padded_act[:, k:k + 2], torch.tensor([k + 1]))[0][0]
+                                for k in range(steps)])
+    gap = ((streamed - expected).abs() / (1 + expected.abs())).max().item()
+    assert expected.abs().max() > 1.0  # the scores are not all clamped at 0
+    assert gap <= 1e-7, gap

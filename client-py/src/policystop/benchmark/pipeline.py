@@ -110,6 +110,8 @@ def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stag
                                              # default or override retrains
                                              "config": asdict(DETECTORS[kind].config_class(
                                                  **preset.detector_config(paths.task, kind))),
+                                             **({"module_version": DETECTORS[kind].module_version}
+                                                if DETECTORS[kind].module_version > 1 else {}),
                                              "epochs_scale": preset.detector_epochs_scale,
                                              "seed": config.seed, "alpha": preset.alpha,
                                              "demos": preset.demos[paths.task],

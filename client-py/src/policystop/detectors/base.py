@@ -64,6 +64,9 @@ class Detector(ABC):
     # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics from
     # (never their labels): only a kind that forecasts needs them
     learns_dynamics: ClassVar[bool] = False
+    # raised when the exported module computes differently from the same config (a stage
+    # record holds the config, not the code): the benchmark then retrains the kind
+    module_version: ClassVar[int] = 1
 
     def __init__(self, config: DetectorConfig | None = None):
         self.config = config if config is not None else self.config_class()

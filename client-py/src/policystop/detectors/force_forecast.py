@@ -88,26 +88,33 @@ def squash(z: torch.Tensor, on: bool) -> torch.Tensor:
 
 
 class ForceForecastScorer(TimeIndexedScorer):
+    """Scores in float64, trained in float32: a step alone (StopCheck's `score_step`) and a whole
+    episode's steps at once (`forward`) run the network's matrix products on different shapes,
+    whose float32 kernels sum in different orders. A forecaster trained at the paper's 600 epochs
+    then differed by 2e-5 between the two on the server's warm-up input (above its 1e-5
+    tolerance, so the server refused the bundle); in float64 the two agree far below it."""
+
     def __init__(self, scaler: FeatureScaler, model: ForceForecaster, input_offset: torch.Tensor,
                  input_scale: torch.Tensor, squash_inputs: bool, plan_steps: int, horizon: int):
         super().__init__(scaler, window=2, horizon=horizon)
-        self.model = model
+        self.model = model.double()
         self.squash_inputs = squash_inputs
         self.plan_steps = plan_steps
-        self.register_buffer("input_offset", input_offset.float())
-        self.register_buffer("input_scale", input_scale.float())
+        self.register_buffer("input_offset", input_offset.double())
+        self.register_buffer("input_scale", input_scale.double())
 
     def forecast_log(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """obs [N, 2, Do] (the step before, then the step), act rows [N, 2, Da*(1+H)] ->
-        every member's log1p forecast force [M, N]."""
+        every member's log1p forecast force [M, N], in float64."""
         act_dim = self.scaler.act_offset.shape[0]
+        obs = obs.double()
         now = obs[:, -1]
-        x = torch.cat([now, now - obs[:, 0], act[:, -1, act_dim:]], dim=1)
+        x = torch.cat([now, now - obs[:, 0], act[:, -1, act_dim:].double()], dim=1)
         x = squash((x - self.input_offset) / self.input_scale, self.squash_inputs)
         return self.model(x.unsqueeze(0).expand(self.model.members, -1, -1))
 
     def step_scores(self, obs: torch.Tensor, act: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return torch.expm1(self.forecast_log(obs, act).mean(dim=0)).clamp_min(0.0)
+        return torch.expm1(self.forecast_log(obs, act).mean(dim=0)).clamp_min(0.0).float()
 
 
 TARGETS = ("tool_force", "safety_margin")
@@ -153,6 +160,7 @@ def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature:
 class ForceForecastDetector(ForecastingDetector):
     kind = "force_forecast"
     aggregation = "running_max"
+    module_version = 2  # 2: scored in float64 (`ForceForecastScorer`)
     config_class = ForceForecastConfig
 
     def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int
