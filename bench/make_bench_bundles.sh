@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Reproducibly makes the benchmark's detector bundles: real bundles of every kind (the paper's six,
 # the envelope, phase-conditioned novelty, the plan and force forecasts: the two that read the
-# policy's planned chunk, plan_steps 8) and the combination force_forecast OR envelope, trained
-# briefly (quality is irrelevant to speed; shapes are what matter: obs 25, act 7, horizon 200),
-# calibrated on held-out demonstrations, plus a 200-episode test set for ScoreEpisodes. 40
-# calibration demonstrations: the combination's alpha/2 = 0.05 needs 19 conformal episodes.
+# policy's planned chunk, plan_steps 8) and the combinations force_forecast OR envelope and OR the
+# CNN ensemble, trained briefly (quality is irrelevant to speed; shapes are what matter: obs 25,
+# act 7, horizon 200), calibrated on held-out demonstrations, plus a 200-episode test set for
+# ScoreEpisodes. 40 calibration demonstrations: a combination's alpha/2 = 0.05 needs 19 conformal
+# episodes.
 #
 #   bench/make_bench_bundles.sh [OUT_DIR]      (default bench/out)
 #
@@ -42,13 +43,16 @@ for kind in $("$PY" -c "from policystop.detectors import KINDS; print(' '.join(K
   mv "$OUT/$kind.tmp/$kind" "$OUT/models/$kind"
   rmdir "$OUT/$kind.tmp"
 done
-COMBINATION=force_forecast_or_envelope
-if [ ! -d "$OUT/models/$COMBINATION" ]; then
-  rm -rf "$OUT/$COMBINATION.tmp"
+# The served combinations: the force forecast OR the envelope (every task), OR the CNN ensemble
+# (the presets' on Arm Manipulation; here on the same Feeding bundles, for its cost)
+for partner in envelope cnn_ensemble; do
+  combination=force_forecast_or_$partner
+  [ -d "$OUT/models/$combination" ] && continue
+  rm -rf "$OUT/$combination.tmp"
   "$PY" -m policystop.cli combine --detector "$OUT/models/force_forecast" \
-      --partner "$OUT/models/envelope" --out "$OUT/$COMBINATION.tmp"
-  "$PY" -m policystop.cli calibrate --bundles "$OUT/$COMBINATION.tmp" --episodes "$OUT/calib.zarr" \
+      --partner "$OUT/models/$partner" --out "$OUT/$combination.tmp"
+  "$PY" -m policystop.cli calibrate --bundles "$OUT/$combination.tmp" --episodes "$OUT/calib.zarr" \
       --source demonstrations --alpha 0.1
-  mv "$OUT/$COMBINATION.tmp" "$OUT/models/$COMBINATION"
-fi
+  mv "$OUT/$combination.tmp" "$OUT/models/$combination"
+done
 echo "bundles in $OUT/models"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The serving benchmark (bench/serving/) in one command: builds the server and the load generator,
-# makes the benchmark bundles (bench/make_bench_bundles.sh: every detector kind and the
-# combination, briefly trained, obs 25 / act 7 / horizon 200; plan_forecast's steps also carry the
+# makes the benchmark bundles (bench/make_bench_bundles.sh: every detector kind and the two
+# combinations, briefly trained, obs 25 / act 7 / horizon 200; plan_forecast's steps also carry the
 # policy's plan of 8 actions), runs the load generator against the Rust server and
 # against a plain Python grpcio server, runs the in-process Python baselines, and rewrites the
 # results section of BENCHMARKS.md. Two server variants run besides the defaults: `before` (no

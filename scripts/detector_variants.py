@@ -40,7 +40,8 @@ from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import alpha_split, functional_conformal
 from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
-from policystop.detectors.combination import EPS
+from policystop.detectors.base import Detector
+from policystop.detectors.combination import EitherScorer
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
@@ -68,17 +69,20 @@ VARIANTS = {
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 
 
-def fit_and_score(kind: str, config: dict, train: list, val: list, episodes: list,
-                  seed: int, dynamics: list, epochs_scale: float) -> tuple[list[np.ndarray], float]:
+def fit(kind: str, config: dict, train: list, val: list, seed: int, dynamics: list,
+        epochs_scale: float) -> tuple[Detector, float]:
     """`kind` with `config` fitted on the demonstrations (and the dynamics rollouts where
-    `config["rollouts"]`), its aggregated prefix scores of `episodes`, and the seconds taken."""
+    `config["rollouts"]`), and the seconds taken."""
     started = time.perf_counter()
     settings = {k: v for k, v in config.items() if k != "rollouts"}
     detector = make_detector(kind, epochs_scale=epochs_scale, **settings)
     detector.fit(train, val, seed=seed, dynamics=dynamics if config.get("rollouts") else ())
-    scores = score_episodes(detector.module, episodes, detector.aggregation,
-                            plan_steps=detector.plan_steps)
-    return scores, round(time.perf_counter() - started, 1)
+    return detector, round(time.perf_counter() - started, 1)
+
+
+def prefix_scores(detector: Detector, episodes: list) -> list[np.ndarray]:
+    return score_episodes(detector.module, episodes, detector.aggregation,
+                          plan_steps=detector.plan_steps)
 
 
 def outcomes(scores: list[np.ndarray], thresholds, rollouts: EpisodeStore) -> dict:
@@ -109,15 +113,29 @@ def safe_scores(scores: list[np.ndarray], rollouts: EpisodeStore) -> list[np.nda
     return [s for s, n in zip(scores, normal) if n]
 
 
-def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
-                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
-    episodes = [Trajectory.of(e) for e in rollouts]
-    scores, seconds = fit_and_score(kind, config, train, val, episodes, seed, dynamics,
-                                    epochs_scale)
+def calibrated_outcomes(scores: list[np.ndarray], rollouts: EpisodeStore, alpha: float,
+                        seed: int) -> dict:
+    """`outcomes` at the thresholds calibrated at alpha on the rollouts' safe successes."""
     calibration = functional_conformal(safe_scores(scores, rollouts), alpha, MAX_EPISODE_STEPS,
                                        "rollouts", seed=seed)
+    return outcomes(scores, calibration.thresholds, rollouts)
+
+
+def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
+                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
+    detector, seconds = fit(kind, config, train, val, seed, dynamics, epochs_scale)
+    scores = prefix_scores(detector, [Trajectory.of(e) for e in rollouts])
     return {"kind": kind, "config": config, "seconds": seconds,
-            **outcomes(scores, calibration.thresholds, rollouts)}
+            **calibrated_outcomes(scores, rollouts, alpha, seed)}
+
+
+def either_scorer(detector: Detector, partner: Detector, thresholds: list) -> EitherScorer:
+    """The served combination's scorer (`combination.combine_bundles`) over the fitted modules,
+    at the components' calibrated thresholds."""
+    width = lambda d: d.module.scaler.act_offset.numel() * (1 + d.plan_steps)  # noqa: E731
+    return EitherScorer(detector.module, partner.module, detector.aggregation,
+                        partner.aggregation, MAX_EPISODE_STEPS, width(detector), width(partner),
+                        *(torch.as_tensor(t) for t in thresholds)).eval()
 
 
 def evaluate_pair(pair: tuple[str, str], configs: dict[str, dict], train: list, val: list,
@@ -125,31 +143,25 @@ def evaluate_pair(pair: tuple[str, str], configs: dict[str, dict], train: list, 
                   epochs_scale: float, fitted: dict) -> list[dict]:
     """The combination `detector OR partner` as the benchmark makes it: each component fitted
     with its preset config, calibrated at alpha/2 on the safe successes (`calibrate.alpha_split`,
-    as `policystop calibrate` does a combination bundle) and the score of
-    `detectors.combination.EitherScorer` (the larger excess over a component's threshold, stop
-    at > 0); and each component alone at alpha, for comparison. `fitted` keeps each kind's
-    scores between pairs (a kind in two pairs is fitted once)."""
+    as `policystop calibrate` does a combination bundle) and scored by
+    `detectors.combination.EitherScorer` over the two fitted modules (stop at > 0); and each
+    component alone at alpha, for comparison. `fitted` keeps each kind's detector and scores
+    between pairs (a kind in two pairs is fitted once)."""
     episodes = [Trajectory.of(e) for e in rollouts]
     for kind in pair:
         if kind not in fitted:
-            fitted[kind] = fit_and_score(kind, configs[kind], train, val, episodes, seed,
-                                         dynamics, epochs_scale)
-    scored = {kind: fitted[kind] for kind in pair}
-    results = []
-    for kind, (scores, seconds) in scored.items():
-        calibration = functional_conformal(safe_scores(scores, rollouts), alpha,
-                                           MAX_EPISODE_STEPS, "rollouts", seed=seed)
-        results.append({"kind": kind, "config": configs[kind], "seconds": seconds,
-                        **outcomes(scores, calibration.thresholds, rollouts)})
-    components = [scored[kind][0] for kind in pair]
-    calibrations = alpha_split([safe_scores(s, rollouts) for s in components], alpha,
+            detector, seconds = fit(kind, configs[kind], train, val, seed, dynamics, epochs_scale)
+            fitted[kind] = detector, prefix_scores(detector, episodes), seconds
+    results = [{"kind": kind, "config": configs[kind], "seconds": fitted[kind][2],
+                **calibrated_outcomes(fitted[kind][1], rollouts, alpha, seed)} for kind in pair]
+    calibrations = alpha_split([safe_scores(fitted[kind][1], rollouts) for kind in pair], alpha,
                                MAX_EPISODE_STEPS, "rollouts", seed=seed)
-    thresholds = [np.asarray(c.thresholds) for c in calibrations]
-    excess = lambda s, thr: (s - thr[:len(s)]) / np.maximum(np.abs(thr[:len(s)]), EPS)  # noqa: E731
-    either = [np.maximum(excess(a, thresholds[0]), excess(b, thresholds[1]))
-              for a, b in zip(*components)]
+    scorer = either_scorer(fitted[pair[0]][0], fitted[pair[1]][0],
+                           [c.thresholds for c in calibrations])
+    either = score_episodes(scorer, episodes, "instantaneous",
+                            plan_steps=max(fitted[kind][0].plan_steps for kind in pair))
     results.append({"kind": "_or_".join(pair), "config": {k: configs[k] for k in pair},
-                    "seconds": sum(scored[k][1] for k in pair),
+                    "seconds": sum(fitted[k][2] for k in pair),
                     **outcomes(either, np.zeros(MAX_EPISODE_STEPS), rollouts)})
     return results
 
