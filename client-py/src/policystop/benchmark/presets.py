@@ -132,9 +132,19 @@ PRESETS = {
     # Thresholds come from the policy's own safe successes (200 calibration rollouts), as at
     # paper size: calibrated on demonstrations, which the policy's successes are not
     # exchangeable with, the guard stopped nearly every episode.
-    "small": Preset(demos=per_task({t: 250 for t in TASKS}),
-                    policy_iters=per_task({t: 2000 for t in TASKS}),
-                    policy_overrides=per_task({t: {"learning_rate": 3e-4} for t in TASKS}),
+    # Bed bathing takes the paper's 1000 demonstrations and a third of its 12000 iterations: at
+    # 250 and 2000 its policy succeeded on 9 of 200 calibration rollouts, too few to calibrate;
+    # at 1000 and 4000 on 68 (seed 0, docs/results/stop-before-harm.md).
+    "small": Preset(demos=per_task({t: 1000 if t == "bed_bathing" else 250 for t in TASKS}),
+                    policy_iters=per_task({t: 4000 if t == "bed_bathing" else 2000
+                                           for t in TASKS}),
+                    # Scratch itch executes 2 planned actions per call, as at paper size: with 8
+                    # its policy succeeded on 14 of 200 calibration rollouts, too few to
+                    # calibrate; with 2 on 62 (seed 0, docs/results/stop-before-harm.md)
+                    policy_overrides=per_task({t: {"learning_rate": 3e-4,
+                                                   **({"n_action_steps": 2}
+                                                      if t == "scratch_itch" else {})}
+                                               for t in TASKS}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
                     dynamics_episodes=200, detector_overrides=ARM_SAFETY_MARGIN,
