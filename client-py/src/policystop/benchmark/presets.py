@@ -135,16 +135,18 @@ PRESETS = {
     # Bed bathing takes the paper's 1000 demonstrations and a third of its 12000 iterations: at
     # 250 and 2000 its policy succeeded on 9 of 200 calibration rollouts, too few to calibrate;
     # at 1000 and 4000 on 68 (seed 0, docs/results/stop-before-harm.md).
-    "small": Preset(demos=per_task({t: 1000 if t == "bed_bathing" else 250 for t in TASKS}),
-                    policy_iters=per_task({t: 4000 if t == "bed_bathing" else 2000
-                                           for t in TASKS}),
+    "small": Preset(demos=per_task({"feeding": 250, "bed_bathing": 1000, "scratch_itch": 250,
+                                    "arm_manipulation": 250}),
+                    policy_iters=per_task({"feeding": 2000, "bed_bathing": 4000,
+                                           "scratch_itch": 2000, "arm_manipulation": 2000}),
                     # Scratch itch executes 2 planned actions per call, as at paper size: with 8
                     # its policy succeeded on 14 of 200 calibration rollouts, too few to
                     # calibrate; with 2 on 62 (seed 0, docs/results/stop-before-harm.md)
-                    policy_overrides=per_task({t: {"learning_rate": 3e-4,
-                                                   **({"n_action_steps": 2}
-                                                      if t == "scratch_itch" else {})}
-                                               for t in TASKS}),
+                    policy_overrides=per_task({
+                        "feeding": {"learning_rate": 3e-4},
+                        "bed_bathing": {"learning_rate": 3e-4},
+                        "scratch_itch": {"learning_rate": 3e-4, "n_action_steps": 2},
+                        "arm_manipulation": {"learning_rate": 3e-4}}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
                     dynamics_episodes=200, detector_overrides=ARM_SAFETY_MARGIN,
