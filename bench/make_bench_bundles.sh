@@ -16,6 +16,10 @@ OUT=${1:-bench/out}
 PY=${PYTHON:-.venv/bin/python}
 EPOCHS_SCALE=${BENCH_EPOCHS_SCALE:-0.02}
 mkdir -p "$OUT"
+# every kind that trains on demonstrations alone (progress_lag learns from policy rollouts, which
+# this script does not make: its serving cost is measured on a benchmark run's bundle, BENCHMARKS.md)
+KINDS=$("$PY" -c "from policystop.detectors import DETECTORS
+print(' '.join(k for k, d in DETECTORS.items() if not d.requires_dynamics))")
 if [ ! -d "$OUT/demos.zarr" ]; then
   "$PY" -m policystop.cli collect --task feeding --episodes 50 --out "$OUT/demos.zarr" --seed-start 0
 fi
@@ -24,7 +28,7 @@ if [ ! -d "$OUT/calib.zarr" ]; then
 fi
 if [ ! -f "$OUT/models/.done" ]; then
   rm -rf "$OUT/models"
-  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds all --out "$OUT/models" \
+  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds "${KINDS// /,}" --out "$OUT/models" \
       --seed 0 --epochs-scale "$EPOCHS_SCALE"
   "$PY" -m policystop.cli calibrate --bundles "$OUT/models" --episodes "$OUT/calib.zarr" \
       --source demonstrations --alpha 0.1
@@ -33,7 +37,7 @@ fi
 # An OUT_DIR made before a kind existed gets it alone, trained and calibrated as above (same data,
 # seed and split), the other bundles kept; each is built beside the models and moved in only once
 # calibrated, so that an interrupted run leaves no uncalibrated bundle to skip next time.
-for kind in $("$PY" -c "from policystop.detectors import KINDS; print(' '.join(KINDS))"); do
+for kind in $KINDS; do
   [ -d "$OUT/models/$kind" ] && continue
   rm -rf "$OUT/$kind.tmp"
   "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds "$kind" \

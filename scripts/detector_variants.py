@@ -65,6 +65,9 @@ VARIANTS = {
     "force_forecast": [dict(rollouts=False)]
     + [dict(rollouts=True, members=m, plan_steps=h) for m, h in ((1, 8), (3, 4), (3, 8), (5, 8))]
     + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")],
+    # it learns only from the rollouts; wider networks, one network alone, a longer fit
+    "progress_lag": [dict(rollouts=True), dict(rollouts=True, hidden=256, layers=3),
+                     dict(rollouts=True, members=1), dict(rollouts=True, epochs=6000)],
 }
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 
@@ -126,6 +129,15 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
     detector, seconds = fit(kind, config, train, val, seed, dynamics, epochs_scale)
     scores = prefix_scores(detector, [Trajectory.of(e) for e in rollouts])
     return {"kind": kind, "config": config, "seconds": seconds,
+            **calibrated_outcomes(scores, rollouts, alpha, seed)}
+
+
+def recorded_progress_bound(rollouts: EpisodeStore, alpha: float, seed: int) -> dict:
+    """What a perfect progress estimate would do: the score of step t is 1 - the progress the env
+    recorded after the action before it (what `progress_lag` estimates), calibrated the same way.
+    Not a detector (it reads the ground truth); the bound on what estimating progress can give."""
+    scores = [1.0 - np.r_[0.0, np.asarray(e.data["progress"], np.float64)[:-1]] for e in rollouts]
+    return {"kind": "recorded_progress (bound)", "config": {}, "seconds": 0.0,
             **calibrated_outcomes(scores, rollouts, alpha, seed)}
 
 
@@ -218,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                              "for the task, alpha split between them")
     parser.add_argument("--preset", default="small", choices=sorted(PRESETS),
                         help="whose per-task detector configs the --pairs components take")
+    parser.add_argument("--progress-bound", action="store_true",
+                        help="also score the rollouts by their recorded progress (the bound on "
+                             "what progress_lag can do; it reads the ground truth)")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
@@ -232,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     rollouts = EpisodeStore(root / "calibration.zarr")
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     results = []
+    if args.progress_bound:
+        results.append(recorded_progress_bound(rollouts, args.alpha, args.seed))
+        print_result(results[-1])
     if args.pairs:
         preset, fitted = PRESETS[args.preset], {}
         for pair in (tuple(p.split("+")) for p in args.pairs.split(",")):
@@ -258,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
             results.append(result)
             print_result(result)
     for kind in args.kinds.split(","):
+        if not any(r["kind"] == kind for r in results):
+            continue  # every variant needs --dynamics
         best = max((r for r in results if r["kind"] == kind),
                    key=lambda r: criterion(kind, r, args.alpha))
         print(f"selected {kind}: {json.dumps(best['config'])}")

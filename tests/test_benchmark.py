@@ -17,7 +17,7 @@ from policystop.benchmark.presets import PRESETS
 from policystop.calibrate import false_stop_limit
 from policystop.data import EpisodeStore
 
-KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, the two forecasts
+KINDS = PRESETS["smoke"].kinds  # the paper's six, the envelope, phase novelty, the two forecasts, the progress lag
 DETECTORS = PRESETS["smoke"].detectors("feeding")  # the kinds, then the combination
 COMBINATION = "force_forecast_or_envelope"
 

@@ -4,7 +4,7 @@ also makes float results reproducible between runs."""
 
 import pytest
 import torch
-from synthetic_episodes import episodes
+from synthetic_episodes import episodes, progress_rollouts
 
 from policystop.detectors import KINDS, make_detector
 
@@ -22,7 +22,9 @@ TEST_CONFIGS = {
     "phase_novelty": dict(),
     "plan_forecast": dict(epochs=20, hidden=64, layers=2),
     "force_forecast": dict(epochs=20, hidden=64, layers=2, members=2),
+    "progress_lag": dict(epochs=30, hidden=32, layers=2, members=2, batch_episodes=4, lr=3e-3),
 }
+
 
 
 @pytest.fixture(scope="session")
@@ -37,6 +39,7 @@ def trained(demos):
     detectors = {}
     for kind in KINDS:
         detector = make_detector(kind, **TEST_CONFIGS[kind])
-        detector.fit(train, val, seed=0)
+        detector.fit(train, val, seed=0, dynamics=(progress_rollouts(seed=4, n=24)
+                                                   if detector.requires_dynamics else ()))
         detectors[kind] = detector
     return detectors

@@ -33,3 +33,20 @@ def episodes(seed: int, n: int, anomalous: bool = False,
              lengths: tuple[int, int] = (50, 90)) -> list[Trajectory]:
     rng = np.random.default_rng(seed)
     return [episode(rng, int(rng.integers(*lengths)), anomalous) for _ in range(n)]
+
+
+def with_progress(e: Trajectory, pace: float = 1.0) -> Trajectory:
+    """`e` as an unlabelled rollout that recorded a `progress` signal: each action moves the task
+    on by 0.02 * max(action[0], 0) * `pace` (capped at 1), so a slower rollout has the same
+    states and a `pace` times smaller first action."""
+    act = e.act.copy()
+    act[:, 0] *= pace
+    progress = np.minimum(np.cumsum(0.02 * np.maximum(act[:, 0], 0.0)), 1.0)
+    return Trajectory(e.obs, act, signals={"progress": progress})
+
+
+def progress_rollouts(seed: int, n: int) -> list:
+    """Unlabelled rollouts with a recorded `progress` signal, at paces from 0.3 to 1 (the kinds
+    that require rollouts learn from these)."""
+    rng = np.random.default_rng(seed)
+    return [with_progress(e, float(rng.uniform(0.3, 1.0))) for e in episodes(seed=seed, n=n)]

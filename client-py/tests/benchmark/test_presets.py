@@ -39,3 +39,18 @@ def test_an_override_changes_its_task_only(tmp_path, monkeypatch):
 def test_an_override_for_a_kind_the_preset_lacks_is_refused():
     with pytest.raises(ValueError, match="none of the preset's kinds"):
         replace(PRESETS["small"], detector_overrides={"feeding": {"plan_forecast": {}}})
+
+
+def test_a_kind_limited_to_some_tasks_is_made_and_served_there_only():
+    paper = PRESETS["paper"]
+    limited = replace(paper, kind_tasks={"progress_lag": ("scratch_itch",)})
+    assert "progress_lag" in limited.kinds_for("scratch_itch")
+    assert "progress_lag" not in limited.kinds_for("feeding")
+    assert limited.kinds_for("feeding") == tuple(k for k in paper.kinds if k != "progress_lag")
+    assert "progress_lag" not in limited.detectors("feeding")
+    assert limited.detectors("scratch_itch") == paper.detectors("scratch_itch")
+    with pytest.raises(ValueError, match="kind_tasks names \\['svm'\\]"):
+        replace(paper, kind_tasks={"svm": ("feeding",)})
+    # a combination's component must be made wherever the combination is
+    with pytest.raises(ValueError, match="a combination's component"):
+        replace(paper, kind_tasks={"envelope": ("feeding",)})

@@ -138,6 +138,16 @@ def test_rollouts_teach_only_the_kinds_that_learn_dynamics(tmp_path, capsys):
     assert "n_dynamics_rollouts" not in envelope.training and "dynamics" not in envelope.training
 
 
+def test_progress_lag_is_refused_before_any_training_without_rollouts(tmp_path, capsys):
+    demos = tmp_path / "demos.zarr"
+    write_store(demos, episodes(seed=24, n=20), [True] * 20)
+    with pytest.raises(SystemExit, match="progress_lag learn from unlabelled policy rollouts: "
+                                         "give --dynamics"):
+        run(["train-detectors", "--data", str(demos), "--kinds", "envelope,progress_lag",
+             "--out", str(tmp_path / "models")])
+    assert not (tmp_path / "models").exists()  # refused up front, not after the envelope
+
+
 def test_train_and_calibrate_on_the_studys_plain_replay_buffer(tmp_path, capsys):
     """data/state, data/action, meta/episode_ends and nothing else: every episode a successful
     demonstration, said on stderr and in the bundle's provenance."""

@@ -34,8 +34,9 @@ def random_batch(batch: int, steps: int, seed: int, act_dim: int = ACT_DIM):
 
 
 # the force forecast scores the force a plan is about to cause, not novelty: a drift that touches
-# nobody is not its to see (test_force_forecast plants a push that ends in a force instead)
-@pytest.mark.parametrize("kind", [k for k in KINDS if k != "force_forecast"])
+# nobody is not its to see (test_force_forecast plants a push that ends in a force instead); the
+# progress lag scores the task left to do (test_progress_lag plants a slow rollout)
+@pytest.mark.parametrize("kind", [k for k in KINDS if k not in ("force_forecast", "progress_lag")])
 def test_scores_separate_a_planted_anomaly(trained, kind):
     normal, anomalous = episodes(seed=2, n=12), episodes(seed=3, n=12, anomalous=True)
     final = [trained[kind].score_prefixes(e)[-1] for e in normal + anomalous]
@@ -210,7 +211,7 @@ def stream(module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("exported", [False, True])
 @pytest.mark.parametrize("kind", ["cnn_ensemble", "envelope", "phase_novelty", "plan_forecast",
-                                  "force_forecast"])
+                                  "force_forecast", "progress_lag"])
 def test_streamed_steps_equal_the_prefix_scores(bundles, trained, kind, exported):
     """score_step carried over a whole episode gives every prefix's score_last, in any batch."""
     module = bundles[kind][0] if exported else trained[kind].module

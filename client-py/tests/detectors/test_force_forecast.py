@@ -168,7 +168,7 @@ def test_a_stored_rollout_brings_its_signals_and_a_demonstration_none(tmp_path):
     with EpisodeWriter(tmp_path / "demos.zarr") as writer:
         writer.append(Episode(obs, act, meta={"seed": 2, "success": True}))
     rollout = Trajectory.of(EpisodeStore(tmp_path / "rollouts.zarr")[0])
-    assert sorted(rollout.signals) == sorted(signals)
+    assert sorted(rollout.signals) == sorted([*signals, "progress"])
     np.testing.assert_array_equal(rollout.signals["force_on_human"], np.arange(5.0))
     assert Trajectory.of(EpisodeStore(tmp_path / "demos.zarr")[0]).signals is None
 

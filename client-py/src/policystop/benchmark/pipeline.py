@@ -222,7 +222,7 @@ def prepare_detectors(paths: TaskPaths, config: BenchmarkConfig) -> None:
     The kinds are independent, and their training steps are too small for a second intra-op
     thread to pay: a process per core keeps the cores busy on whole models instead.
     """
-    kinds, workers = config.preset.kinds, config.workers
+    kinds, workers = config.preset.kinds_for(paths.task), config.workers
     pending = [k for k in kinds if not detector_stage(paths, config, k).done()]
     if workers <= 1 or len(pending) <= 1:
         train_detectors(paths, config, list(kinds))

@@ -75,9 +75,11 @@ class Preset:
     detector_overrides: dict[str, dict[str, dict]] = field(default_factory=dict)
     kinds: tuple[str, ...] = ("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
                               "tranad", "envelope", "phase_novelty", "plan_forecast",
-                              "force_forecast")
+                              "force_forecast", "progress_lag")
     # made and calibrated after their components; evaluated and guarded like the kinds
     combinations: tuple[Combination, ...] = (FORCE_FORECAST_OR_ENVELOPE, FORCE_FORECAST_OR_CNN_ARM)
+    # kinds made on some tasks only ({kind: tasks}); a kind not named here is made on every task
+    kind_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for c in self.combinations:
@@ -85,6 +87,11 @@ class Preset:
             if missing or c.name in self.kinds:
                 raise ValueError(f"combination {c.name}: components {missing} are not among the "
                                  f"preset's kinds, or its name is one of them")
+        unknown = [k for k in self.kind_tasks if k not in self.kinds]
+        partial = [c.name for c in self.combinations for k in c.components if k in self.kind_tasks]
+        if unknown or partial:
+            raise ValueError(f"kind_tasks names {unknown}, none of the preset's kinds, or a "
+                             f"combination's component ({partial})")
         for task, kinds in self.detector_overrides.items():
             unknown = [k for k in kinds if k not in self.kinds]
             if unknown:
@@ -98,9 +105,13 @@ class Preset:
     def combinations_for(self, task: str) -> tuple[Combination, ...]:
         return tuple(c for c in self.combinations if c.applies_to(task))
 
+    def kinds_for(self, task: str) -> tuple[str, ...]:
+        """The kinds made on `task`."""
+        return tuple(k for k in self.kinds if task in self.kind_tasks.get(k, (task,)))
+
     def detectors(self, task: str) -> tuple[str, ...]:
-        """Every served detector's name on `task`: the kinds, then its combinations."""
-        return self.kinds + tuple(c.name for c in self.combinations_for(task))
+        """Every served detector's name on `task`: its kinds, then its combinations."""
+        return self.kinds_for(task) + tuple(c.name for c in self.combinations_for(task))
 
 
 def per_task(values: dict) -> dict:

@@ -20,7 +20,7 @@ import numpy as np
 from policystop.bundle import CALIBRATION_SOURCES, MANIFEST_FILE, Calibration, read_manifest
 from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle, false_stop_probability
 from policystop.data import EpisodeStore
-from policystop.detectors import KINDS, Trajectory, make_detector, split_train_val
+from policystop.detectors import DETECTORS, KINDS, Trajectory, make_detector, split_train_val
 from policystop.detectors.combination import combine_bundles
 from policystop.policy.labels import is_normal
 
@@ -42,7 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--dynamics",
                        help="unlabelled policy rollouts (zarr, on seeds of their own) for the kinds "
                             "that learn the task's dynamics from them (plan_forecast, "
-                            "force_forecast); their labels are never read")
+                            "force_forecast; progress_lag needs them); their labels are never "
+                            "read")
     train.set_defaults(func=train_detectors_command)
 
     combine = subparsers.add_parser(
@@ -103,6 +104,10 @@ def parse_kinds(text: str) -> list[str]:
 
 def train_detectors_command(args: argparse.Namespace) -> int:
     kinds = parse_kinds(args.kinds)
+    needing = [k for k in kinds if DETECTORS[k].requires_dynamics]
+    if needing and not args.dynamics:
+        raise SystemExit(f"{', '.join(needing)} learn from unlabelled policy rollouts: give "
+                         "--dynamics, or leave them out of --kinds")
     demos, data_kind = read_normal_episodes(args.data)
     train, val = split_train_val(demos, args.val_fraction, args.seed)
     provenance = dict(data=str(args.data), data_sha256=data_sha256(demos),

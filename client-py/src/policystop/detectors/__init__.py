@@ -1,7 +1,8 @@
 """The stopping detectors behind one interface (`Detector`), exported as bundles: the paper's six,
 the physical envelope (the baseline every detector must beat), phase-conditioned novelty, the
-plan forecast (the envelope of the states the policy's planned chunk leads to) and the force
-forecast (the force on the person that chunk is about to cause).
+plan forecast (the envelope of the states the policy's planned chunk leads to), the force
+forecast (the force on the person that chunk is about to cause) and the progress lag (how much
+of the task is still to do, against the policy's successes at the same step).
 
     detector = make_detector("wm_mvt_flow", epochs_scale=0.5)
     detector.fit(train_episodes, val_episodes, seed=0)     # demonstrations only
@@ -22,13 +23,15 @@ from policystop.detectors.mlp_ensemble import MLPEnsembleDetector
 from policystop.detectors.mvt_flow import MVTFlowDetector
 from policystop.detectors.phase_novelty import PhaseNoveltyDetector
 from policystop.detectors.plan_forecast import PlanForecastDetector
+from policystop.detectors.progress_lag import ProgressLagDetector
 from policystop.detectors.tranad import TranADDetector
 from policystop.detectors.vae import VAEDetector
 from policystop.detectors.wm_mvt_flow import WMMVTFlowDetector
 
 DETECTORS: dict[str, type[Detector]] = {cls.kind: cls for cls in (
     MLPEnsembleDetector, CNNEnsembleDetector, MVTFlowDetector, WMMVTFlowDetector, VAEDetector,
-    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector, PlanForecastDetector, ForceForecastDetector)}
+    TranADDetector, EnvelopeDetector, PhaseNoveltyDetector, PlanForecastDetector, ForceForecastDetector,
+    ProgressLagDetector)}
 KINDS = tuple(DETECTORS)
 
 

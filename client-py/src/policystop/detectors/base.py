@@ -64,6 +64,8 @@ class Detector(ABC):
     # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics from
     # (never their labels): only a kind that forecasts needs them
     learns_dynamics: ClassVar[bool] = False
+    # Whether it cannot be fitted without them (its targets are signals only rollouts record)
+    requires_dynamics: ClassVar[bool] = False
     # raised when the exported module computes differently from the same config (a stage
     # record holds the config, not the code): the benchmark then retrains the kind
     module_version: ClassVar[int] = 1
@@ -81,6 +83,9 @@ class Detector(ABC):
         robot's motions do, never what is normal)."""
         if dynamics and not self.learns_dynamics:
             raise ValueError(f"{self.kind} learns from demonstrations only; it takes no rollouts")
+        if self.requires_dynamics and not dynamics:
+            raise ValueError(f"{self.kind} learns from unlabelled policy rollouts (--dynamics); "
+                             "none were given")
         self.dynamics = list(dynamics)  # with their recorded plans
         started = time.perf_counter()
         self.module = self._fit(list(train), list(val), seed).eval()

@@ -25,9 +25,10 @@ from policystop.horizon import MAX_EPISODE_STEPS
 class Trajectory(NamedTuple):
     """One episode as detectors see it: obs[t] is the observation before act[t]; plan[t] is the
     policy's planned chunk at step t (act[t] first), where the episode recorded one; signals are
-    the ground-truth safety signals after act[t] (`policy.labels.SAFETY_LIMITS`' keys), where the
-    episode recorded them (a rollout does, a demonstration does not). No detector reads signals
-    at run time; a kind may learn to forecast them (`force_forecast`'s `safety_margin` target)."""
+    the ground-truth safety signals after act[t] (`policy.labels.SAFETY_LIMITS`' keys) and the
+    task's `progress`, where the episode recorded them (a rollout does, a demonstration does not).
+    No detector reads signals at run time; a kind may learn to forecast them (`force_forecast`'s
+    `safety_margin` target, `progress_lag`'s progress)."""
 
     obs: np.ndarray  # [T, obs_dim]
     act: np.ndarray  # [T, act_dim]
@@ -36,12 +37,13 @@ class Trajectory(NamedTuple):
 
     @classmethod
     def of(cls, episode) -> "Trajectory":
-        """The trajectory of a stored episode (`policystop.data.Episode`), its plan and safety
+        """The trajectory of a stored episode (`policystop.data.Episode`), its plan and recorded
         signals included."""
         # here, not at the top: the policy package imports the diffusion stack (seconds)
         from policystop.policy.labels import SAFETY_LIMITS
 
-        signals = ({name: np.asarray(episode.data[name]) for name in SAFETY_LIMITS}
+        signals = ({name: np.asarray(episode.data[name])
+                    for name in (*SAFETY_LIMITS, "progress") if name in episode.data}
                    if all(name in episode.data for name in SAFETY_LIMITS) else None)
         return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY), signals)
 

@@ -35,13 +35,12 @@ import dataclasses
 
 import numpy as np
 import torch
-from torch import nn
 
 from policystop.detectors.base import ForecastConfig, ForecastingDetector
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
                                          member_batches, planned_chunks, scaled_epochs,
                                          seed_everything)
-from policystop.detectors.mlp_ensemble import EnsembleLinear
+from policystop.detectors.mlp_ensemble import EnsembleMLP
 from policystop.detectors.time_indexed import TimeIndexedScorer
 
 
@@ -66,23 +65,6 @@ class ForceForecastConfig(ForecastConfig):
     squash_inputs: bool = True
 
 
-class ForceForecaster(nn.Module):
-    """`members` MLPs in one batched network: squashed inputs [M, N, in] -> log1p(force) [M, N]."""
-
-    def __init__(self, members: int, in_features: int, hidden: int, layers: int):
-        super().__init__()
-        sizes = [in_features] + [hidden] * layers
-        blocks: list[nn.Module] = []
-        for a, b in zip(sizes[:-1], sizes[1:]):
-            blocks += [EnsembleLinear(members, a, b), nn.SiLU()]
-        blocks.append(EnsembleLinear(members, hidden, 1))
-        self.net = nn.Sequential(*blocks)
-        self.members = members
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)[..., 0]
-
-
 def squash(z: torch.Tensor, on: bool) -> torch.Tensor:
     return torch.sign(z) * torch.log1p(z.abs()) if on else z
 
@@ -94,7 +76,7 @@ class ForceForecastScorer(TimeIndexedScorer):
     then differed by 2e-5 between the two on the server's warm-up input (above its 1e-5
     tolerance, so the server refused the bundle); in float64 the two agree far below it."""
 
-    def __init__(self, scaler: FeatureScaler, model: ForceForecaster, input_offset: torch.Tensor,
+    def __init__(self, scaler: FeatureScaler, model: EnsembleMLP, input_offset: torch.Tensor,
                  input_scale: torch.Tensor, squash_inputs: bool, plan_steps: int, horizon: int):
         super().__init__(scaler, window=2, horizon=horizon)
         self.model = model.double()
@@ -190,7 +172,7 @@ class ForceForecastDetector(ForecastingDetector):
         x_t, y_t = prepared(x), torch.as_tensor(y, dtype=torch.float32)
         v_x_t, v_y_t = prepared(v_x), torch.as_tensor(v_y, dtype=torch.float32)
         generator = seed_everything(seed)
-        model = ForceForecaster(cfg.members, x_t.shape[1], cfg.hidden, cfg.layers)
+        model = EnsembleMLP(cfg.members, x_t.shape[1], cfg.hidden, cfg.layers)
         optimiser = adamw(model.parameters(), cfg.lr, cfg.weight_decay)
         best = BestOnValidation(model)
         n = len(y_t)

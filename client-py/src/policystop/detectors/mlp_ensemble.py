@@ -47,6 +47,24 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+class EnsembleMLP(nn.Module):
+    """`members` MLPs with one output in one batched network: inputs [M, N, in] -> [M, N] (the
+    force forecast's log force, the progress estimate's increments)."""
+
+    def __init__(self, members: int, in_features: int, hidden: int, layers: int):
+        super().__init__()
+        sizes = [in_features] + [hidden] * layers
+        blocks: list[nn.Module] = []
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            blocks += [EnsembleLinear(members, a, b), nn.SiLU()]
+        blocks.append(EnsembleLinear(members, hidden, 1))
+        self.net = nn.Sequential(*blocks)
+        self.members = members
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)[..., 0]
+
+
 class MLPEnsemble(nn.Module):
     def __init__(self, members: int, in_features: int, state_dim: int, hidden: int, layers: int,
                  log_var_bounds: tuple[float, float]):
