@@ -165,7 +165,12 @@ PRESETS = {
                     # rollouts (79 of 149 impacts stopped before the harm against 16,
                     # docs/results/stop-before-harm.md), to keep the main job within 20 minutes
                     kinds=("mlp_ensemble", "cnn_ensemble", "mvt_flow", "wm_mvt_flow", "vae",
-                           "tranad", "envelope", "phase_novelty", "force_forecast")),
+                           "tranad", "envelope", "phase_novelty", "force_forecast",
+                           "progress_lag"),
+                    # where a failure is progress too slow (validation, Bed Bathing: 69 of 132
+                    # calibration failures stopped before step 100, 7 of 65 safe successes;
+                    # docs/results/stop-before-harm.md); not on Feeding, within its 20 minutes
+                    kind_tasks={"progress_lag": ("bed_bathing", "scratch_itch")}),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos=per_task({"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                                     "arm_manipulation": 1000}),
