@@ -65,9 +65,9 @@ VARIANTS = {
     "force_forecast": [dict(rollouts=False)]
     + [dict(rollouts=True, members=m, plan_steps=h) for m, h in ((1, 8), (3, 4), (3, 8), (5, 8))]
     + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")],
-    # it learns only from the rollouts; wider networks, one network alone, a longer fit
-    "progress_lag": [dict(rollouts=True), dict(rollouts=True, hidden=256, layers=3),
-                     dict(rollouts=True, members=1), dict(rollouts=True, epochs=6000)],
+    # it learns only from the rollouts (a wider network, 256 x 3, was stopped unfinished after
+    # 25 minutes of fitting on Bed Bathing: docs/results/stop-before-harm.md)
+    "progress_lag": [dict(rollouts=True)],
 }
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
 
