@@ -22,9 +22,9 @@ from policystop.envs.registry import TASKS
 def test_every_preset_serves_the_combination_after_its_components():
     for preset in PRESETS.values():
         for task in TASKS:
-            served = preset.detectors(task)
-            assert served[:len(preset.kinds)] == preset.kinds
-            assert "force_forecast_or_envelope" in served[len(preset.kinds):]
+            served, kinds = preset.detectors(task), preset.kinds_for(task)
+            assert served[:len(kinds)] == kinds
+            assert "force_forecast_or_envelope" in served[len(kinds):]
         assert {"force_forecast", "envelope", "cnn_ensemble"} <= set(preset.kinds)
         # the partner chosen on Arm Manipulation's validation rollouts, there only
         assert "force_forecast_or_cnn_ensemble" in preset.detectors("arm_manipulation")
