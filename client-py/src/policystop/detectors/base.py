@@ -61,8 +61,8 @@ class Detector(ABC):
     # Planned actions per step the module reads beside the executed one (the manifest's
     # plan_steps): 0 for every kind that looks only at what was done
     plan_steps: int = 0
-    # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics from
-    # (never their labels): only a kind that forecasts needs them
+    # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics or
+    # recorded signals from (never their labels): the forecasts and the progress lag
     learns_dynamics: ClassVar[bool] = False
     # Whether it cannot be fitted without them (its targets are signals only rollouts record)
     requires_dynamics: ClassVar[bool] = False
