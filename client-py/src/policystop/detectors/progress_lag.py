@@ -133,23 +133,28 @@ def progress_samples(episodes: list[Trajectory]) -> list[Tuple[np.ndarray, np.nd
     return samples
 
 
-def padded(samples, rows: list[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                              torch.Tensor, torch.Tensor]:
-    """The episodes `rows` of `samples` zero-padded: before, after [E, T, Do], action [E, T, Da],
-    progress [E, T] and the mask of real steps [E, T]."""
-    steps = max(len(samples[i][3]) for i in rows)
-    picked = [samples[i] for i in rows]
-    out = [torch.zeros(len(rows), steps, part.shape[1], dtype=torch.float32)
-           for part in picked[0][:3]]
-    target = torch.zeros(len(rows), steps, dtype=torch.float64)
-    mask = torch.zeros(len(rows), steps, dtype=torch.float64)
-    for n, sample in enumerate(picked):
+def padded(samples) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                             torch.Tensor]:
+    """Every episode of `samples` zero-padded to the longest: before, after [E, T, Do], action
+    [E, T, Da], progress [E, T] and the mask of real steps [E, T]."""
+    steps = max(len(sample[3]) for sample in samples)
+    out = [torch.zeros(len(samples), steps, part.shape[1], dtype=torch.float32)
+           for part in samples[0][:3]]
+    target = torch.zeros(len(samples), steps, dtype=torch.float64)
+    mask = torch.zeros(len(samples), steps, dtype=torch.float64)
+    for n, sample in enumerate(samples):
         length = len(sample[3])
         for part, values in zip(out, sample[:3]):
             part[n, :length] = torch.as_tensor(values)
         target[n, :length] = torch.as_tensor(sample[3])
         mask[n, :length] = 1.0
     return out[0], out[1], out[2], target, mask
+
+
+def minibatch(batch, rows: list[int]):
+    """The episodes `rows` of a padded batch, cut to the longest of them."""
+    steps = int(batch[4][rows].sum(dim=1).max())
+    return tuple(part[rows][:, :steps] for part in batch)
 
 
 def running_error(scorer: ProgressLagScorer, batch) -> torch.Tensor:
@@ -184,7 +189,8 @@ class ProgressLagDetector(Detector):
         deltas = np.concatenate([np.diff(e.obs, axis=0) for e in train if len(e.obs) > 1])
         delta_scale = torch.as_tensor(np.maximum(deltas.std(axis=0), 1e-4))
         fit, held = progress_samples(fit_rollouts), progress_samples(held_rollouts)
-        held_batch = padded(held, list(range(len(held))))
+        held_batch = padded(held)
+        fit_batch = padded(fit)
         generator = seed_everything(seed)
         obs_dim, act_dim = train[0].obs.shape[1], train[0].act.shape[1]
         model = EnsembleMLP(cfg.members, 2 * obs_dim + act_dim, cfg.hidden, cfg.layers)
@@ -195,7 +201,8 @@ class ProgressLagDetector(Detector):
             scorer.train()
             order = torch.randperm(len(fit), generator=generator).tolist()
             for start in range(0, len(order), cfg.batch_episodes):
-                loss = running_error(scorer, padded(fit, order[start:start + cfg.batch_episodes]))
+                rows = order[start:start + cfg.batch_episodes]
+                loss = running_error(scorer, minibatch(fit_batch, rows))
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
