@@ -41,7 +41,7 @@ from policystop.calibrate import alpha_split, functional_conformal
 from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.detectors.base import Detector
-from policystop.detectors.combination import EitherScorer
+from policystop.detectors.combination import EitherScorer, act_width
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
@@ -144,7 +144,7 @@ def recorded_progress_bound(rollouts: EpisodeStore, alpha: float, seed: int) -> 
 def either_scorer(detector: Detector, partner: Detector, thresholds: list) -> EitherScorer:
     """The served combination's scorer (`combination.combine_bundles`) over the fitted modules,
     at the components' calibrated thresholds."""
-    width = lambda d: d.module.scaler.act_offset.numel() * (1 + d.plan_steps)  # noqa: E731
+    width = lambda d: act_width(d.module.scaler.act_offset.numel(), d.plan_steps)  # noqa: E731
     return EitherScorer(detector.module, partner.module, detector.aggregation,
                         partner.aggregation, MAX_EPISODE_STEPS, width(detector), width(partner),
                         *(torch.as_tensor(t) for t in thresholds)).eval()

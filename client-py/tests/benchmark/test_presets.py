@@ -54,3 +54,21 @@ def test_a_kind_limited_to_some_tasks_is_made_and_served_there_only():
     # a combination's component must be made wherever the combination is
     with pytest.raises(ValueError, match="a combination's component"):
         replace(paper, kind_tasks={"envelope": ("feeding",)})
+
+
+def test_more_calibration_rollouts_reach_the_rollout_and_detector_stages(tmp_path):
+    from policystop.cli import main
+
+    more = BenchmarkConfig(preset_name="small", calibration_episodes=600, workdir=tmp_path)
+    assert more.preset.calibration_episodes == 600
+    assert BenchmarkConfig(preset_name="small").preset.calibration_episodes == 200
+    paths = TaskPaths(tmp_path / "feeding", tmp_path / "models", "feeding")
+    calibrated = lambda config: detector_stage(paths, config, "envelope").params["calibration"]  # noqa: E731
+    # a larger calibration set recalibrates: the detector stage's identity changes
+    assert calibrated(more) != calibrated(BenchmarkConfig(preset_name="small", workdir=tmp_path))
+    # the smoke preset calibrates on held-out demonstrations: the count would mean nothing
+    with pytest.raises(SystemExit, match="calibrates on held-out demonstrations"):
+        main(["benchmark", "--preset", "smoke", "--calibration-episodes", "10",
+              "--workdir", str(tmp_path)])
+    with pytest.raises(SystemExit, match="at least 1"):
+        main(["benchmark", "--calibration-episodes", "0", "--workdir", str(tmp_path)])

@@ -199,6 +199,9 @@ class BenchmarkConfig:
     preset_name: str = "small"
     # Guarded rollouts per detector on the first N test seeds; None: the preset's.
     guard_episodes: int | None = None
+    # Policy rollouts that calibrate (seeds 200000...); None: the preset's. More rollouts give
+    # more safe successes, each a smaller share of the false-stop budget.
+    calibration_episodes: int | None = None
     tasks: tuple[str, ...] = ("feeding",)
     workdir: Path = Path("runs/benchmark")
     report: Path = Path("report")
@@ -217,6 +220,8 @@ class BenchmarkConfig:
         preset = PRESETS[self.preset_name]
         if self.guard_episodes is not None:
             preset = replace(preset, guard_episodes=self.guard_episodes)
+        if self.calibration_episodes is not None:
+            preset = replace(preset, calibration_episodes=self.calibration_episodes)
         return preset
 
     @property

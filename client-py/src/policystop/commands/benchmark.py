@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--guard-episodes", type=int, metavar="N",
                    help="guarded rollouts per detector on the first N test seeds (default: the "
                         "preset's: 200 per detector at paper size)")
+    p.add_argument("--calibration-episodes", type=int, metavar="N",
+                   help="policy rollouts that calibrate the thresholds, seeds 200000... (default: "
+                        "the preset's: 200; only where the preset calibrates on rollouts)")
     p.add_argument("--demonstrations", default=defaults.demonstrations, metavar="SOURCE",
                    help="where the demonstrations come from: scripted (default; collected), "
                         "ppo:<model dir> (a train-expert model; collected), teleop:<zarr> or the "
@@ -44,6 +47,13 @@ def benchmark_command(args: argparse.Namespace) -> int:
         raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(known_tasks())}")
     if args.guard_episodes is not None and args.guard_episodes < 1:
         raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
+    if args.calibration_episodes is not None:
+        if args.calibration_episodes < 1:
+            raise SystemExit(f"--calibration-episodes must be at least 1, got "
+                             f"{args.calibration_episodes}")
+        if PRESETS[args.preset].calibration_source != "rollouts":
+            raise SystemExit(f"--calibration-episodes: the {args.preset} preset calibrates on "
+                             "held-out demonstrations, not on policy rollouts")
     token = Path(args.token_file).read_text().strip() if args.token_file else None
     from policystop.benchmark.sources import DemonstrationSpecError, parse_demonstrations
 
@@ -52,7 +62,8 @@ def benchmark_command(args: argparse.Namespace) -> int:
     except DemonstrationSpecError as error:
         raise SystemExit(str(error)) from None
     return run(BenchmarkConfig(
-        preset_name=args.preset, guard_episodes=args.guard_episodes, tasks=tuple(tasks),
+        preset_name=args.preset, guard_episodes=args.guard_episodes,
+        calibration_episodes=args.calibration_episodes, tasks=tuple(tasks),
         workdir=args.workdir, report=args.report, stages=args.stages, seed=args.seed,
         server=args.server, server_bin=args.server_bin, workers=args.workers, token=token,
         demonstrations=args.demonstrations))

@@ -45,6 +45,11 @@ EPS = 1e-6  # a threshold of about 0 scales the excess by 1/EPS instead of divid
 ROLES = ("detector", "partner")  # component a, component b
 
 
+def act_width(act_dim: int, plan_steps: int) -> int:
+    """The width of a component's act rows: the executed action, then its plan's steps."""
+    return act_dim * (1 + plan_steps)
+
+
 def _stream_spec(module: nn.Module, role: str) -> Tuple[int, int]:
     """The component's (W, S); refuses a module that does not stream through `score_step`."""
     if isinstance(module, torch.jit.ScriptModule):
@@ -170,9 +175,10 @@ def combine_bundles(detector: str | os.PathLike, partner: str | os.PathLike,
     if shape(manifest_a) != shape(manifest_b):
         raise BundleError(f"components disagree on (obs_dim, act_dim, max_horizon): "
                           f"{shape(manifest_a)} and {shape(manifest_b)}")
-    width = lambda m: m.act_dim * (1 + m.plan_steps)  # noqa: E731
     scorer = EitherScorer(module_a, module_b, manifest_a.aggregation, manifest_b.aggregation,
-                          manifest_a.max_horizon, width(manifest_a), width(manifest_b))
+                          manifest_a.max_horizon,
+                          act_width(manifest_a.act_dim, manifest_a.plan_steps),
+                          act_width(manifest_b.act_dim, manifest_b.plan_steps))
     manifest = Manifest(kind=KIND, obs_dim=manifest_a.obs_dim, act_dim=manifest_a.act_dim,
                         max_horizon=manifest_a.max_horizon, aggregation="instantaneous",
                         plan_steps=max(manifest_a.plan_steps, manifest_b.plan_steps),
