@@ -56,7 +56,7 @@ def test_a_kind_limited_to_some_tasks_is_made_and_served_there_only():
         replace(paper, kind_tasks={"envelope": ("feeding",)})
 
 
-def test_more_calibration_rollouts_reach_the_rollout_and_detector_stages(tmp_path):
+def test_more_calibration_and_dynamics_rollouts_reach_the_detector_stages(tmp_path):
     from policystop.cli import main
 
     more = BenchmarkConfig(preset_name="small", calibration_episodes=600, workdir=tmp_path)
@@ -70,5 +70,12 @@ def test_more_calibration_rollouts_reach_the_rollout_and_detector_stages(tmp_pat
     with pytest.raises(SystemExit, match="calibrates on held-out demonstrations"):
         main(["benchmark", "--preset", "smoke", "--calibration-episodes", "10",
               "--workdir", str(tmp_path)])
-    with pytest.raises(SystemExit, match="at least 1"):
-        main(["benchmark", "--calibration-episodes", "0", "--workdir", str(tmp_path)])
+    # more dynamics rollouts retrain the kinds that learn from them, and only those
+    dynamics = BenchmarkConfig(preset_name="small", dynamics_episodes=600, workdir=tmp_path)
+    assert dynamics.preset.dynamics_episodes == 600
+    learnt = lambda config, kind: detector_stage(paths, config, kind).params["dynamics"]  # noqa: E731
+    assert learnt(dynamics, "force_forecast") == 600
+    assert learnt(dynamics, "envelope") == 0
+    for flag in ("--calibration-episodes", "--dynamics-episodes", "--guard-episodes"):
+        with pytest.raises(SystemExit, match=f"{flag} must be at least 1"):
+            main(["benchmark", flag, "0", "--workdir", str(tmp_path)])

@@ -191,6 +191,10 @@ PRESETS = {
 }
 
 
+# the preset's counts that the command line can override (BenchmarkConfig's fields of these names)
+OVERRIDABLE_COUNTS = ("guard_episodes", "calibration_episodes", "dynamics_episodes")
+
+
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """One run of the pipeline: a preset's sizes, what the command line overrides of them, and
@@ -202,6 +206,9 @@ class BenchmarkConfig:
     # Policy rollouts that calibrate (seeds 200000...); None: the preset's. More rollouts give
     # more safe successes, each a smaller share of the false-stop budget.
     calibration_episodes: int | None = None
+    # Unlabelled policy rollouts the dynamics-learning kinds learn from (seeds 300000...); None:
+    # the preset's.
+    dynamics_episodes: int | None = None
     tasks: tuple[str, ...] = ("feeding",)
     workdir: Path = Path("runs/benchmark")
     report: Path = Path("report")
@@ -218,10 +225,9 @@ class BenchmarkConfig:
     @property
     def preset(self) -> Preset:
         preset = PRESETS[self.preset_name]
-        if self.guard_episodes is not None:
-            preset = replace(preset, guard_episodes=self.guard_episodes)
-        if self.calibration_episodes is not None:
-            preset = replace(preset, calibration_episodes=self.calibration_episodes)
+        for count in OVERRIDABLE_COUNTS:
+            if getattr(self, count) is not None:
+                preset = replace(preset, **{count: getattr(self, count)})
         return preset
 
     @property

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from policystop.benchmark.presets import PRESETS, STAGE_GROUPS, BenchmarkConfig
+from policystop.benchmark.presets import (OVERRIDABLE_COUNTS, PRESETS, STAGE_GROUPS,
+                                         BenchmarkConfig)
 from policystop.commands import add_assistive_gym_options
 from policystop.envs.registry import TASKS, known_tasks
 
@@ -30,6 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration-episodes", type=int, metavar="N",
                    help="policy rollouts that calibrate the thresholds, seeds 200000... (default: "
                         "the preset's: 200; only where the preset calibrates on rollouts)")
+    p.add_argument("--dynamics-episodes", type=int, metavar="N",
+                   help="unlabelled policy rollouts for the kinds that learn the dynamics, seeds "
+                        "300000... (default: the preset's: 200)")
     p.add_argument("--demonstrations", default=defaults.demonstrations, metavar="SOURCE",
                    help="where the demonstrations come from: scripted (default; collected), "
                         "ppo:<model dir> (a train-expert model; collected), teleop:<zarr> or the "
@@ -45,15 +49,14 @@ def benchmark_command(args: argparse.Namespace) -> int:
     unknown = set(tasks) - set(known_tasks())
     if unknown:
         raise SystemExit(f"unknown tasks {sorted(unknown)}; known: {', '.join(known_tasks())}")
-    if args.guard_episodes is not None and args.guard_episodes < 1:
-        raise SystemExit(f"--guard-episodes must be at least 1, got {args.guard_episodes}")
-    if args.calibration_episodes is not None:
-        if args.calibration_episodes < 1:
-            raise SystemExit(f"--calibration-episodes must be at least 1, got "
-                             f"{args.calibration_episodes}")
-        if PRESETS[args.preset].calibration_source != "rollouts":
-            raise SystemExit(f"--calibration-episodes: the {args.preset} preset calibrates on "
-                             "held-out demonstrations, not on policy rollouts")
+    for count in OVERRIDABLE_COUNTS:
+        if getattr(args, count) is not None and getattr(args, count) < 1:
+            raise SystemExit(f"--{count.replace('_', '-')} must be at least 1, got "
+                             f"{getattr(args, count)}")
+    calibrates_on_rollouts = PRESETS[args.preset].calibration_source == "rollouts"
+    if args.calibration_episodes is not None and not calibrates_on_rollouts:
+        raise SystemExit(f"--calibration-episodes: the {args.preset} preset calibrates on "
+                         "held-out demonstrations, not on policy rollouts")
     token = Path(args.token_file).read_text().strip() if args.token_file else None
     from policystop.benchmark.sources import DemonstrationSpecError, parse_demonstrations
 
@@ -62,8 +65,7 @@ def benchmark_command(args: argparse.Namespace) -> int:
     except DemonstrationSpecError as error:
         raise SystemExit(str(error)) from None
     return run(BenchmarkConfig(
-        preset_name=args.preset, guard_episodes=args.guard_episodes,
-        calibration_episodes=args.calibration_episodes, tasks=tuple(tasks),
-        workdir=args.workdir, report=args.report, stages=args.stages, seed=args.seed,
-        server=args.server, server_bin=args.server_bin, workers=args.workers, token=token,
-        demonstrations=args.demonstrations))
+        preset_name=args.preset, **{count: getattr(args, count) for count in OVERRIDABLE_COUNTS},
+        tasks=tuple(tasks), workdir=args.workdir, report=args.report, stages=args.stages,
+        seed=args.seed, server=args.server, server_bin=args.server_bin, workers=args.workers,
+        token=token, demonstrations=args.demonstrations))
