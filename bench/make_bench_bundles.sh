@@ -19,10 +19,9 @@ PY=${PYTHON:-.venv/bin/python}
 EPOCHS_SCALE=${BENCH_EPOCHS_SCALE:-0.02}
 mkdir -p "$OUT"
 # the kinds that train on demonstrations alone, and those that need policy rollouts besides
-KINDS=$("$PY" -c "from policystop.detectors import DETECTORS
-print(' '.join(k for k, d in DETECTORS.items() if not d.requires_dynamics))")
-ROLLOUT_KINDS=$("$PY" -c "from policystop.detectors import DETECTORS
-print(' '.join(k for k, d in DETECTORS.items() if d.requires_dynamics))")
+{ read -r KINDS; read -r ROLLOUT_KINDS; } < <("$PY" -c "from policystop.detectors import DETECTORS
+for rollouts in (False, True):
+    print(' '.join(k for k, d in DETECTORS.items() if d.requires_dynamics == rollouts))")
 if [ ! -d "$OUT/demos.zarr" ]; then
   "$PY" -m policystop.cli collect --task feeding --episodes 50 --out "$OUT/demos.zarr" --seed-start 0
 fi
