@@ -42,6 +42,7 @@ from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.detectors.base import Detector
 from policystop.detectors.combination import EitherScorer, act_width
+from policystop.detectors.progress_lag import ProgressLagScorer
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
@@ -67,20 +68,44 @@ VARIANTS = {
     + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")],
     # it learns only from the rollouts (a wider network, 256 x 3, was stopped unfinished after
     # 25 minutes of fitting on Bed Bathing: docs/results/stop-before-harm.md)
-    "progress_lag": [dict(rollouts=True)],
+    "progress_lag": [dict(rollouts=True)]
+    # the same fitted increments scored as the rate since the task began (`ProgressLagConfig.score`)
+    + [dict(rollouts=True, score="rate", start_at=start, rate_smoothing=smoothing)
+       for start, smoothing in itertools.product((0.02, 0.05, 0.1), (5.0, 10.0, 20.0))],
 }
+# config fields that change only how a fitted module scores, not what it learns: variants that
+# differ in these alone share one fit (`rescored`)
+SCORING_FIELDS = {"progress_lag": ("score", "start_at", "rate_smoothing")}
 LOOKING_AHEAD = ("plan_forecast", "force_forecast")
+
+
+FITTED: dict[tuple, tuple[Detector, float]] = {}  # (kind, fitting fields) -> first fit of them
 
 
 def fit(kind: str, config: dict, train: list, val: list, seed: int, dynamics: list,
         epochs_scale: float) -> tuple[Detector, float]:
     """`kind` with `config` fitted on the demonstrations (and the dynamics rollouts where
-    `config["rollouts"]`), and the seconds taken."""
+    `config["rollouts"]`), and the seconds its fit took."""
+    scoring = SCORING_FIELDS.get(kind, ())
+    key = (kind, json.dumps({k: v for k, v in config.items() if k not in scoring}, sort_keys=True))
+    if key in FITTED:
+        return rescored(FITTED[key][0], config), FITTED[key][1]
     started = time.perf_counter()
     settings = {k: v for k, v in config.items() if k != "rollouts"}
     detector = make_detector(kind, epochs_scale=epochs_scale, **settings)
     detector.fit(train, val, seed=seed, dynamics=dynamics if config.get("rollouts") else ())
-    return detector, round(time.perf_counter() - started, 1)
+    FITTED[key] = detector, round(time.perf_counter() - started, 1)
+    return FITTED[key]
+
+
+def rescored(detector: Detector, config: dict) -> Detector:
+    """A copy of the fitted `detector` whose module scores as `config`'s scoring fields say
+    (progress_lag: the same increments, scored as the lag or the rate)."""
+    copy = make_detector(detector.kind, **{k: v for k, v in config.items() if k != "rollouts"})
+    cfg, module = copy.config, detector.module
+    copy.module = ProgressLagScorer(module.scaler, module.model, module.delta_scale,
+                                    module.horizon, cfg.score, cfg.start_at, cfg.rate_smoothing)
+    return copy
 
 
 def prefix_scores(detector: Detector, episodes: list) -> list[np.ndarray]:
@@ -180,14 +205,17 @@ def evaluate_pair(pair: tuple[str, str], configs: dict[str, dict], train: list, 
 
 def criterion(kind: str, result: dict, alpha: float) -> tuple:
     """What selects a variant. The kinds that look ahead exist to stop before the harm, so the
-    unsafe rollouts they stop before their harm, among the variants whose in-sample false stops
-    stay within alpha of the safe successes (they calibrated the thresholds, so more is a
-    warning)."""
+    unsafe rollouts they stop before their harm, and the progress lag exists to stop slow failures
+    early, so the failures it stops before step 100: each among the variants whose in-sample
+    false stops stay within alpha of the safe successes (they calibrated the thresholds, so more
+    is a warning). The others: the mean time-matched AUROC."""
     auroc = result["criterion_mean_time_matched_auroc_20_100"] or -1.0
-    if kind not in LOOKING_AHEAD:
-        return (auroc,)
     within = result["safe_successes_stopped"] <= alpha * result["safe_successes"]
-    return (within, result["unsafe_stopped_before_harm"], auroc)
+    if kind in LOOKING_AHEAD:
+        return (within, result["unsafe_stopped_before_harm"], auroc)
+    if kind == "progress_lag":
+        return (within, result["failures_stopped_before_step_100"], auroc)
+    return (auroc,)
 
 
 def print_result(result: dict) -> None:

@@ -1,6 +1,7 @@
 """The serving levers (BENCHMARKS.md), end to end: cross-session batching, the `receptive_field()`
-window, the `score_step` streams of the real sub-trajectory CNN and of the two time-indexed kinds
-(the envelope and phase-conditioned novelty), and `--score-every`. Each must
+window, the `score_step` streams of the real sub-trajectory CNN, of the two time-indexed kinds
+(the envelope and phase-conditioned novelty) and of the progress lag (scored as the lag and as
+the rate, whose state holds two floats), and `--score-every`. Each must
 leave every served score equal to the full-prefix score of the same module computed in Python (to
 1e-5), except where --score-every repeats a score by design.
 """
@@ -33,6 +34,8 @@ EITHER = "lever-novelty-or-envelope"
 LYING_STREAM = "lever-lying-stream"
 FRAGILE_STREAM = "lever-fragile-stream"
 HUGE_STREAM = "lever-huge-stream"
+PROGRESS_LAG = "lever-progress-lag"
+PROGRESS_RATE = "lever-progress-rate"
 
 
 class WindowedDetector(torch.nn.Module):
@@ -112,10 +115,15 @@ class FragileStream(mb.CumulativeMeanDetector):
 
 def trained_streaming(kind: str, stats: mb.Statistics, **config) -> torch.jit.ScriptModule:
     """A real detector of `kind` that streams through `score_step`, briefly trained on fixture
-    episodes."""
+    episodes (and, for a kind that learns from rollouts, on fixture rollouts whose progress rises
+    at rates of their own)."""
     episodes = [Trajectory(*mb.normal_episode(stats, seed=300 + i, length=T)) for i in range(16)]
     detector = make_detector(kind, horizon=T, **config)
-    detector.fit(episodes[:12], episodes[12:], seed=0)
+    rollouts = [Trajectory(*mb.normal_episode(stats, seed=320 + i, length=T),
+                           signals={"progress": np.minimum(np.arange(1, T + 1) * (i + 1) / (4 * T),
+                                                           1.0)})
+                for i in range(8)] if detector.requires_dynamics else ()
+    detector.fit(episodes[:12], episodes[12:], seed=0, dynamics=rollouts)
     return torch.jit.script(detector.module)
 
 
@@ -125,10 +133,11 @@ def lever_models(tmp_path_factory):
     fixtures = mb.make_fixture_bundles(models)
     stats = fixtures.statistics
 
-    def calibrated(name: str, kind: str, module: torch.jit.ScriptModule, seed: int) -> None:
+    def calibrated(name: str, kind: str, module: torch.jit.ScriptModule, seed: int,
+                   aggregation: str = "running_max") -> None:
         write_bundle(models / name, module, mb._manifest(
-            kind, stats, T, "running_max", seed, mb._calibrate(module, "running_max", stats, T,
-                                                               400 + seed)))
+            kind, stats, T, aggregation, seed, mb._calibrate(module, aggregation, stats, T,
+                                                             400 + seed)))
 
     def refused(name: str, kind: str, module: torch.jit.ScriptModule) -> None:
         write_bundle(models / name, module, Manifest(
@@ -139,6 +148,10 @@ def lever_models(tmp_path_factory):
     calibrated(STREAMED, "cnn_ensemble", trained_streaming("cnn_ensemble", stats, epochs=1), 1)
     calibrated(ENVELOPE, "envelope", trained_streaming("envelope", stats), 7)
     calibrated(NOVELTY, "phase_novelty", trained_streaming("phase_novelty", stats), 8)
+    for name, score in ((PROGRESS_LAG, "lag"), (PROGRESS_RATE, "rate")):
+        calibrated(name, "progress_lag", trained_streaming(
+            "progress_lag", stats, epochs=3, hidden=16, members=2, score=score, start_at=0.05),
+                   10, aggregation="instantaneous")
     # novelty OR envelope, alpha split between them (the combination streams both states)
     combine_bundles(models / NOVELTY, models / ENVELOPE, models / EITHER)
     rng = np.random.default_rng(409)
@@ -186,7 +199,7 @@ def run_sessions(target: str, detector: str, episodes: list, prefix: str) -> lis
 
 
 @pytest.mark.parametrize("detector", [mb.RUNMAX, mb.INST, WINDOWED, STREAMED, ENVELOPE, NOVELTY,
-                                      EITHER])
+                                      EITHER, PROGRESS_LAG, PROGRESS_RATE])
 def test_batched_concurrent_sessions_match_python(batching_server, lever_models, detector):
     episodes = [mb.normal_episode(lever_models.statistics, seed=100 + i, length=T)
                 for i in range(8)]
@@ -194,6 +207,9 @@ def test_batched_concurrent_sessions_match_python(batching_server, lever_models,
     for (obs, act), scores in zip(episodes, served):
         expected = mb.reference_scores(lever_models.bundle(detector), obs, act)
         np.testing.assert_allclose(scores, expected, rtol=1e-5, atol=1e-5)
+        if detector == PROGRESS_RATE:
+            # the rate's second float of state is exercised: 0 before the start, a rate after
+            assert expected[0] == 0.0 and (expected != 0.0).any()
 
 
 def test_a_streaming_claim_that_changes_scores_is_refused(batching_server):

@@ -8,7 +8,9 @@ from synthetic_episodes import ACT_DIM, OBS_DIM, episodes
 
 from policystop.bundle import aggregate, load_bundle
 from policystop.detectors import KINDS, MAX_EPISODE_STEPS, make_detector, score_episodes
+from policystop.detectors.base import to_torchscript
 from policystop.detectors.common import MaskedSequenceScorer, pad_episodes
+from policystop.detectors.progress_lag import ProgressLagScorer
 from policystop.detectors.wm_mvt_flow import WMMVTFlowConfig, draw_prefix_lengths
 from policystop.metrics import auroc
 
@@ -209,12 +211,24 @@ def stream(module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
     return torch.stack(scores, dim=1)
 
 
+def rate_scored(module: ProgressLagScorer, start_at: float) -> ProgressLagScorer:
+    """The same fitted increments scored as the rate since the sum passed `start_at`."""
+    return ProgressLagScorer(module.scaler, module.model, module.delta_scale, module.horizon,
+                             "rate", start_at, 10.0).eval()
+
+
 @pytest.mark.parametrize("exported", [False, True])
 @pytest.mark.parametrize("kind", ["cnn_ensemble", "envelope", "phase_novelty", "plan_forecast",
-                                  "force_forecast", "progress_lag"])
+                                  "force_forecast", "progress_lag", "progress_lag:rate"])
 def test_streamed_steps_equal_the_prefix_scores(bundles, trained, kind, exported):
     """score_step carried over a whole episode gives every prefix's score_last, in any batch."""
-    module = bundles[kind][0] if exported else trained[kind].module
+    if kind == "progress_lag:rate":
+        # a start that some rows pass early and others late (the increments of random states)
+        module = rate_scored(trained["progress_lag"].module, start_at=0.0)
+        module = to_torchscript(module) if exported else module
+        kind = "progress_lag"
+    else:
+        module = bundles[kind][0] if exported else trained[kind].module
     width = act_width(trained, kind)
     obs, act, _ = random_batch(3, MAX_EPISODE_STEPS, seed=17, act_dim=width)
     with torch.no_grad():

@@ -7,7 +7,8 @@ import torch
 from synthetic_episodes import episodes, progress_rollouts, with_progress
 
 from policystop.detectors import Trajectory, make_detector
-from policystop.detectors.progress_lag import progress_samples
+from policystop.detectors.common import pad_episodes
+from policystop.detectors.progress_lag import ProgressLagScorer, progress_samples
 
 
 def test_each_change_is_paired_with_the_progress_visible_after_it():
@@ -61,3 +62,29 @@ def test_the_same_seed_fits_the_same_increments(demos):
     with torch.no_grad():
         for pa, pb in zip(a.module.parameters(), b.module.parameters()):
             torch.testing.assert_close(pa, pb, rtol=0, atol=0)
+
+
+def test_the_rate_counts_the_progress_per_step_from_the_step_the_sum_passed_the_start(trained):
+    lag = trained["progress_lag"].module
+    rollouts = progress_rollouts(seed=41, n=4)
+    obs, act, lengths = pad_episodes(rollouts)
+    with torch.no_grad():
+        total = (1.0 - lag(obs, act, lengths)).double().numpy()
+        start_at = float(np.median(total[:, 30]))
+        rate = ProgressLagScorer(lag.scaler, lag.model, lag.delta_scale, lag.horizon, "rate",
+                                 start_at, 10.0).eval()
+        scores = rate(obs, act, lengths).double().numpy()
+    started_by_30 = 0
+    for row, length in zip(range(len(rollouts)), lengths.tolist()):
+        passed = np.flatnonzero(total[row, :length] > start_at)
+        assert len(passed), "every rollout makes progress"
+        start = passed[0]
+        started_by_30 += start <= 30
+        steps = np.arange(length)
+        # by hand: nothing before the start, then the sum over the steps since it (smoothed)
+        since = np.maximum(steps - start, 0) + 10.0
+        expected = np.where(steps >= start, -total[row, :length] / since, 0.0)
+        np.testing.assert_allclose(scores[row, :length], expected, rtol=1e-5, atol=1e-7)
+    assert 0 < started_by_30 < len(rollouts)  # the start differs between rollouts
+    with pytest.raises(ValueError, match="neither 'lag' nor 'rate'"):
+        ProgressLagScorer(lag.scaler, lag.model, lag.delta_scale, lag.horizon, "share")

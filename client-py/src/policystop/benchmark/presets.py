@@ -125,6 +125,14 @@ def per_task(values: dict) -> dict:
 # calibration rollouts stopped before harm against 15; docs/results/stop-before-harm.md). Our task
 # only: the fork's was not validated with it.
 ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_margin"}}}
+# Bed Bathing's progress lag is scored as the rate since the task began: how long the approach
+# takes varies between successes, and as the share left to do their slowest set every threshold
+# (validation, embedded default, seed 2's 1000 calibration rollouts: 302 of 652 failures stopped
+# before step 100 against 214, 29 of 345 safe successes against 33;
+# docs/results/stop-before-harm.md, "The rate since the task began"). Our task only.
+BED_BATHING_PROGRESS_RATE = {"bed_bathing": {"progress_lag": {
+    "score": "rate", "start_at": 0.05, "rate_smoothing": 20.0}}}
+DETECTOR_OVERRIDES = {**ARM_SAFETY_MARGIN, **BED_BATHING_PROGRESS_RATE}
 
 PRESETS = {
     # Every stage and every report file at the least size that runs them; the numbers mean
@@ -160,7 +168,7 @@ PRESETS = {
                         "arm_manipulation": {"learning_rate": 3e-4}}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
-                    dynamics_episodes=200, detector_overrides=ARM_SAFETY_MARGIN,
+                    dynamics_episodes=200, detector_overrides=DETECTOR_OVERRIDES,
                     # without plan_forecast, which the force forecast superseded on the validation
                     # rollouts (79 of 149 impacts stopped before the harm against 16,
                     # docs/results/stop-before-harm.md), to keep the main job within 20 minutes
@@ -187,7 +195,7 @@ PRESETS = {
                     test_episodes=200, calibration_episodes=200,
                     detector_epochs_scale=1.0, guard_episodes=200, alpha=0.05,
                     calibration_source="rollouts", dynamics_episodes=200,
-                    detector_overrides=ARM_SAFETY_MARGIN),
+                    detector_overrides=DETECTOR_OVERRIDES),
 }
 
 

@@ -18,6 +18,12 @@ left at that step (functional conformal: mu_t + h sigma_t), so a rollout is stop
 falls further behind its successes than they spread. No clock is in the score itself: a stall is
 scored by the progress it lacks, not by the steps it took.
 
+Scored as the **rate** instead (`score="rate"`), step t gets minus the sum divided by the steps
+since the sum first passed `start_at` (plus a smoothing count), and 0 before: how fast the task
+goes once it has begun. The step it began is a second float of stream state. A success that took
+long to reach the arm and then wiped briskly is then not behind, and a rollout that has not begun
+when the successes have scores as the slowest of all.
+
 It is trained without failure labels. Its targets are the env's `progress` signal (the task's own
 [0, 1] measure: share of the arm wiped, scratches made) recorded by unlabelled policy rollouts on
 seeds of their own (the benchmark's `rollout-dynamics` stage), as the force forecast learns the
@@ -57,6 +63,15 @@ class ProgressLagConfig(DetectorConfig):
     lr: float = 1e-3
     weight_decay: float = 1e-5
     batch_episodes: int = 32  # rollouts per minibatch (the loss runs along whole episodes)
+    # what the estimate is scored as: "lag", the share still to do at step t (1 - sum); or
+    # "rate", the progress per step since the sum first passed `start_at`, negated so that slower
+    # scores higher (0 before it starts). The rate leaves out how long the approach took, which
+    # varies between successes as much as between a success and a failure: on Bed Bathing's
+    # validation rollouts it stops more failures before step 100 at the same false stops
+    # (docs/results/stop-before-harm.md, "The rate since the task began")
+    score: str = "lag"
+    start_at: float = 0.05
+    rate_smoothing: float = 10.0  # steps added to the time since the start (a rate over 1 step is noise)
 
 
 class ProgressLagScorer(nn.Module):
@@ -65,11 +80,17 @@ class ProgressLagScorer(nn.Module):
     carried sum is rounded to float32 after every step in both paths, as the server stores it."""
 
     def __init__(self, scaler: FeatureScaler, model: EnsembleMLP, delta_scale: torch.Tensor,
-                 horizon: int):
+                 horizon: int, score: str = "lag", start_at: float = 0.05,
+                 rate_smoothing: float = 10.0):
         super().__init__()
+        if score not in ("lag", "rate"):
+            raise ValueError(f"progress_lag score {score!r} is neither 'lag' nor 'rate'")
         self.scaler = scaler
         self.model = model.double()
         self.horizon = horizon
+        self.rate = score == "rate"
+        self.start_at = float(start_at)
+        self.rate_smoothing = float(rate_smoothing)
         self.register_buffer("delta_scale", delta_scale.double())
 
     def increments(self, before: torch.Tensor, now: torch.Tensor,
@@ -81,9 +102,21 @@ class ProgressLagScorer(nn.Module):
                        act_n.double()], dim=1)
         return self.model(x.unsqueeze(0).expand(self.model.members, -1, -1)).mean(dim=0)
 
+    def rate_score(self, total: torch.Tensor, started: torch.Tensor, t: torch.Tensor
+                   ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The negated rate of step t [B] from the sum after it (float32 [B]) and the step the
+        sum first passed `start_at`, plus one (float32 [B], 0 while it has not): (score, started)."""
+        started = torch.where((started == 0) & (total > self.start_at),
+                              (t + 1).to(torch.float32), started)
+        elapsed = t.double() - (started.double() - 1.0) + self.rate_smoothing
+        score = torch.where(started > 0, -(total.double() / elapsed),
+                            torch.zeros_like(elapsed)).float()
+        return score, started
+
     def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         batch, steps = obs.shape[0], obs.shape[1]
-        scores = torch.ones(batch, steps, dtype=torch.float32, device=obs.device)
+        first = 0.0 if self.rate else 1.0  # nothing done yet: no rate, the whole task left
+        scores = torch.full((batch, steps), first, dtype=torch.float32, device=obs.device)
         if steps < 2:
             return scores
         gained = self.increments(obs[:, :-1].reshape(batch * (steps - 1), -1),
@@ -91,9 +124,14 @@ class ProgressLagScorer(nn.Module):
                                  act[:, :-1].reshape(batch * (steps - 1), -1))
         gained = gained.reshape(batch, steps - 1)
         total = torch.zeros(batch, dtype=torch.float32, device=obs.device)
+        started = torch.zeros(batch, dtype=torch.float32, device=obs.device)
         for t in range(1, steps):
             total = (total.double() + gained[:, t - 1]).float()
-            scores[:, t] = 1.0 - total
+            if self.rate:
+                step = torch.full((batch,), t, dtype=torch.int64, device=obs.device)
+                scores[:, t], started = self.rate_score(total, started, step)
+            else:
+                scores[:, t] = 1.0 - total
         return scores
 
     @torch.jit.export
@@ -104,8 +142,9 @@ class ProgressLagScorer(nn.Module):
 
     @torch.jit.export
     def stream_spec(self) -> Tuple[int, int]:
-        """(steps `score_step` reads, state size): the step and the one before; the sum."""
-        return 2, 1
+        """(steps `score_step` reads, state size): the step and the one before; the sum, and for
+        the rate the step it started (plus one)."""
+        return 2, (2 if self.rate else 1)
 
     @torch.jit.export
     def score_step(self, state: torch.Tensor, obs: torch.Tensor, act: torch.Tensor,
@@ -115,6 +154,9 @@ class ProgressLagScorer(nn.Module):
         gained = self.increments(obs[:, 0], obs[:, 1], act[:, 0])
         gained = torch.where(lengths > 1, gained, torch.zeros_like(gained))
         total = (state[:, 0].double() + gained).float()
+        if self.rate:
+            score, started = self.rate_score(total, state[:, 1], lengths - 1)
+            return score, torch.stack([total, started], dim=1)
         return 1.0 - total, total[:, None]
 
 
@@ -194,7 +236,8 @@ class ProgressLagDetector(Detector):
         generator = seed_everything(seed)
         obs_dim, act_dim = train[0].obs.shape[1], train[0].act.shape[1]
         model = EnsembleMLP(cfg.members, 2 * obs_dim + act_dim, cfg.hidden, cfg.layers)
-        scorer = ProgressLagScorer(scaler, model, delta_scale, cfg.horizon)
+        scorer = ProgressLagScorer(scaler, model, delta_scale, cfg.horizon, cfg.score,
+                                   cfg.start_at, cfg.rate_smoothing)
         optimiser = adamw(scorer.model.parameters(), cfg.lr, cfg.weight_decay)
         best = BestOnValidation(scorer.model)
         for epoch in range(scaled_epochs(cfg.epochs, cfg.epochs_scale)):
