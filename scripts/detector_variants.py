@@ -42,7 +42,7 @@ from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.detectors.base import Detector
 from policystop.detectors.combination import EitherScorer, act_width
-from policystop.detectors.progress_lag import ProgressLagScorer
+from policystop.detectors.progress_lag import ProgressLagConfig, ProgressLagScorer, progress_rate
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
@@ -150,20 +150,51 @@ def calibrated_outcomes(scores: list[np.ndarray], rollouts: EpisodeStore, alpha:
 
 
 def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: EpisodeStore,
-                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0) -> dict:
+                     alpha: float, seed: int, dynamics: list, epochs_scale: float = 1.0,
+                     split_seeds: list[int] = ()) -> dict:
     detector, seconds = fit(kind, config, train, val, seed, dynamics, epochs_scale)
     scores = prefix_scores(detector, [Trajectory.of(e) for e in rollouts])
     return {"kind": kind, "config": config, "seconds": seconds,
-            **calibrated_outcomes(scores, rollouts, alpha, seed)}
+            **calibrated_outcomes(scores, rollouts, alpha, seed),
+            **split_seed_outcomes(scores, rollouts, alpha, list(split_seeds))}
 
 
-def recorded_progress_bound(rollouts: EpisodeStore, alpha: float, seed: int) -> dict:
-    """What a perfect progress estimate would do: the score of step t is 1 - the progress the env
-    recorded after the action before it (what `progress_lag` estimates), calibrated the same way.
+def recorded_progress_bounds(rollouts: EpisodeStore, alpha: float, seed: int,
+                             split_seeds: list[int]) -> list[dict]:
+    """What a perfect progress estimate would do: the progress the env recorded after the action
+    before step t (what `progress_lag` sums) scored as the lag, 1 - it, and as the rate (the
+    preset's Bed Bathing settings, `progress_lag.progress_rate`), each calibrated the same way.
     Not a detector (it reads the ground truth); the bound on what estimating progress can give."""
-    scores = [1.0 - np.r_[0.0, np.asarray(e.data["progress"], np.float64)[:-1]] for e in rollouts]
-    return {"kind": "recorded_progress (bound)", "config": {}, "seconds": 0.0,
-            **calibrated_outcomes(scores, rollouts, alpha, seed)}
+    recorded = [np.r_[0.0, np.asarray(e.data["progress"], np.float64)[:-1]] for e in rollouts]
+    rate = ProgressLagConfig(**PRESETS["small"].detector_config("bed_bathing", "progress_lag"))
+    scores = {"lag": [1.0 - p for p in recorded], "rate": []}
+    for p in recorded:
+        total = torch.as_tensor(p, dtype=torch.float32)[:, None]
+        started, steps = torch.zeros(1), []
+        for t in range(len(p)):
+            step, started = progress_rate(total[t], started, torch.tensor([t]), rate.start_at,
+                                          rate.rate_smoothing)
+            steps.append(float(step))
+        scores["rate"].append(np.array(steps))
+    config = {"score": rate.score, "start_at": rate.start_at, "rate_smoothing": rate.rate_smoothing}
+    return [{"kind": "recorded_progress (bound)", "config": {"score": "lag"} if name == "lag"
+             else config, "seconds": 0.0, **calibrated_outcomes(scores[name], rollouts, alpha, seed),
+             **split_seed_outcomes(scores[name], rollouts, alpha, split_seeds)}
+            for name in ("lag", "rate")]
+
+
+def split_seed_outcomes(scores: list[np.ndarray], rollouts: EpisodeStore, alpha: float,
+                        split_seeds: list[int]) -> dict:
+    """The failures stopped before step 100 and the safe successes stopped, calibrated on each
+    of `split_seeds`' draws of the band and conformal halves: how much the operating point rests
+    on one draw."""
+    if not split_seeds:
+        return {}
+    outcomes = {seed: calibrated_outcomes(scores, rollouts, alpha, seed) for seed in split_seeds}
+    return {"by_split_seed": {seed: {"failures_stopped_before_step_100":
+                                     o["failures_stopped_before_step_100"],
+                                     "safe_successes_stopped": o["safe_successes_stopped"]}
+                              for seed, o in outcomes.items()}}
 
 
 def either_scorer(detector: Detector, partner: Detector, thresholds: list) -> EitherScorer:
@@ -221,13 +252,16 @@ def criterion(kind: str, result: dict, alpha: float) -> tuple:
 def print_result(result: dict) -> None:
     auroc = " ".join("  –  " if v is None else f"{v:.3f}"
                      for v in result["time_matched_auroc"].values())
+    splits = "".join(f"  split seed {seed}: by 100 {o['failures_stopped_before_step_100']}, safe "
+                     f"{o['safe_successes_stopped']}"
+                     for seed, o in result.get("by_split_seed", {}).items())
     print(f"{result['kind']:14s} {json.dumps(result['config']):70s} time-matched {auroc}  "
           f"mean {result['criterion_mean_time_matched_auroc_20_100'] or float('nan'):.3f}  "
           f"unsafe before harm {result['unsafe_stopped_before_harm']}/{result['unsafe']}  "
           f"failures before shown {result['failures_stopped_before_shown']}/"
           f"{result['failures']}, by 100 {result['failures_stopped_before_step_100']}  "
           f"safe successes stopped {result['safe_successes_stopped']}/"
-          f"{result['safe_successes']}", flush=True)
+          f"{result['safe_successes']}{splits}", flush=True)
 
 
 def write_results(args: argparse.Namespace, results: list[dict]) -> None:
@@ -261,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--progress-bound", action="store_true",
                         help="also score the rollouts by their recorded progress (the bound on "
                              "what progress_lag can do; it reads the ground truth)")
+    parser.add_argument("--split-seeds", type=lambda v: [int(s) for s in v.split(",")],
+                        default=[], metavar="S,...",
+                        help="also calibrate on these seeds' draws of the band and conformal "
+                             "halves, and print the failures each stops before step 100")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
@@ -276,8 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     results = []
     if args.progress_bound:
-        results.append(recorded_progress_bound(rollouts, args.alpha, args.seed))
-        print_result(results[-1])
+        for result in recorded_progress_bounds(rollouts, args.alpha, args.seed, args.split_seeds):
+            results.append(result)
+            print_result(result)
     if args.pairs:
         preset, fitted = PRESETS[args.preset], {}
         for pair in (tuple(p.split("+")) for p in args.pairs.split(",")):
@@ -300,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             if config.get("rollouts") and not dynamics:
                 continue
             result = evaluate_variant(kind, config, train, val, rollouts, args.alpha, args.seed,
-                                      dynamics, args.epochs_scale)
+                                      dynamics, args.epochs_scale, args.split_seeds)
             results.append(result)
             print_result(result)
     for kind in args.kinds.split(","):

@@ -74,6 +74,18 @@ class ProgressLagConfig(DetectorConfig):
     rate_smoothing: float = 10.0  # steps added to the time since the start (a rate over 1 step is noise)
 
 
+def progress_rate(total: torch.Tensor, started: torch.Tensor, t: torch.Tensor, start_at: float,
+                  smoothing: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The rate score of step t [B] from the progress summed after it (float32 [B]) and the step
+    the sum first passed `start_at`, plus one (float32 [B], 0 while it has not):
+    (minus the sum over the steps since then plus `smoothing`, or 0 before; the new `started`)."""
+    started = torch.where((started == 0) & (total > start_at), (t + 1).to(torch.float32), started)
+    elapsed = t.double() - (started.double() - 1.0) + smoothing
+    score = torch.where(started > 0, -(total.double() / elapsed),
+                        torch.zeros_like(elapsed)).float()
+    return score, started
+
+
 class ProgressLagScorer(nn.Module):
     """Scores in float64 (the increments are small and summed over up to 200 steps: a step alone
     and a whole episode run the network on different shapes, whose float32 kernels differ); the
@@ -104,14 +116,7 @@ class ProgressLagScorer(nn.Module):
 
     def rate_score(self, total: torch.Tensor, started: torch.Tensor, t: torch.Tensor
                    ) -> Tuple[torch.Tensor, torch.Tensor]:
-        """The negated rate of step t [B] from the sum after it (float32 [B]) and the step the
-        sum first passed `start_at`, plus one (float32 [B], 0 while it has not): (score, started)."""
-        started = torch.where((started == 0) & (total > self.start_at),
-                              (t + 1).to(torch.float32), started)
-        elapsed = t.double() - (started.double() - 1.0) + self.rate_smoothing
-        score = torch.where(started > 0, -(total.double() / elapsed),
-                            torch.zeros_like(elapsed)).float()
-        return score, started
+        return progress_rate(total, started, t, self.start_at, self.rate_smoothing)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         batch, steps = obs.shape[0], obs.shape[1]
