@@ -114,10 +114,6 @@ class ProgressLagScorer(nn.Module):
                        act_n.double()], dim=1)
         return self.model(x.unsqueeze(0).expand(self.model.members, -1, -1)).mean(dim=0)
 
-    def rate_score(self, total: torch.Tensor, started: torch.Tensor, t: torch.Tensor
-                   ) -> Tuple[torch.Tensor, torch.Tensor]:
-        return progress_rate(total, started, t, self.start_at, self.rate_smoothing)
-
     def forward(self, obs: torch.Tensor, act: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         batch, steps = obs.shape[0], obs.shape[1]
         first = 0.0 if self.rate else 1.0  # nothing done yet: no rate, the whole task left
@@ -130,11 +126,12 @@ class ProgressLagScorer(nn.Module):
         gained = gained.reshape(batch, steps - 1)
         total = torch.zeros(batch, dtype=torch.float32, device=obs.device)
         started = torch.zeros(batch, dtype=torch.float32, device=obs.device)
+        step_index = torch.arange(steps, device=obs.device)
         for t in range(1, steps):
             total = (total.double() + gained[:, t - 1]).float()
             if self.rate:
-                step = torch.full((batch,), t, dtype=torch.int64, device=obs.device)
-                scores[:, t], started = self.rate_score(total, started, step)
+                scores[:, t], started = progress_rate(total, started, step_index[t].expand(batch),
+                                                      self.start_at, self.rate_smoothing)
             else:
                 scores[:, t] = 1.0 - total
         return scores
@@ -160,7 +157,8 @@ class ProgressLagScorer(nn.Module):
         gained = torch.where(lengths > 1, gained, torch.zeros_like(gained))
         total = (state[:, 0].double() + gained).float()
         if self.rate:
-            score, started = self.rate_score(total, state[:, 1], lengths - 1)
+            score, started = progress_rate(total, state[:, 1], lengths - 1, self.start_at,
+                                           self.rate_smoothing)
             return score, torch.stack([total, started], dim=1)
         return 1.0 - total, total[:, None]
 
