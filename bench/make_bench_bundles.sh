@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # Reproducibly makes the benchmark's detector bundles: real bundles of every kind (the paper's six,
 # the envelope, phase-conditioned novelty, the plan and force forecasts: the two that read the
-# policy's planned chunk, plan_steps 8; the progress lag) and the combinations force_forecast OR
-# envelope and OR the CNN ensemble, trained briefly (quality is irrelevant to speed; shapes are
-# what matter: obs 25, act 7, horizon 200), calibrated on held-out demonstrations, plus a
-# 200-episode test set for ScoreEpisodes. 40 calibration demonstrations: a combination's
-# alpha/2 = 0.05 needs 19 conformal episodes. The kinds that learn only from policy rollouts
-# (progress_lag) learn from 20 rollouts of a diffusion policy trained for 50 iterations on the
-# same demonstrations: a poor policy, but its rollouts record the signals these kinds read.
+# policy's planned chunk, plan_steps 8; the progress lag, also scored as the rate) and the
+# combinations force_forecast OR envelope and OR the CNN ensemble, trained briefly (quality is
+# irrelevant to speed; shapes are what matter: obs 25, act 7, horizon 200), calibrated on held-out
+# demonstrations, plus a 200-episode test set for ScoreEpisodes. 40 calibration demonstrations: a
+# combination's alpha/2 = 0.05 needs 19 conformal episodes. The kinds that learn only from policy
+# rollouts (progress_lag) learn from 20 rollouts of a diffusion policy trained for 50 iterations on
+# the same demonstrations: a poor policy, but its rollouts record the signals these kinds read.
 #
 #   bench/make_bench_bundles.sh [OUT_DIR]      (default bench/out)
 #
@@ -61,6 +61,20 @@ for kind in $KINDS $ROLLOUT_KINDS; do
   mv "$OUT/$kind.tmp/$kind" "$OUT/models/$kind"
   rmdir "$OUT/$kind.tmp"
 done
+# progress_lag scored as the rate since the task began (Bed Bathing's preset setting, read from the
+# presets), the same data and seed: its cost beside the lag's
+if [ ! -d "$OUT/models/progress_lag_rate" ]; then
+  rate_config=$("$PY" -c "import json; from policystop.benchmark.presets import DETECTOR_OVERRIDES as o
+print(json.dumps(o['bed_bathing']['progress_lag']))")
+  rm -rf "$OUT/progress_lag_rate.tmp"
+  "$PY" -m policystop.cli train-detectors --data "$OUT/demos.zarr" --kinds progress_lag \
+      --out "$OUT/progress_lag_rate.tmp" --seed 0 --epochs-scale "$EPOCHS_SCALE" \
+      --dynamics "$OUT/rollouts.zarr" --config "$rate_config"
+  "$PY" -m policystop.cli calibrate --bundles "$OUT/progress_lag_rate.tmp/progress_lag" \
+      --episodes "$OUT/calib.zarr" --source demonstrations --alpha 0.1
+  mv "$OUT/progress_lag_rate.tmp/progress_lag" "$OUT/models/progress_lag_rate"
+  rmdir "$OUT/progress_lag_rate.tmp"
+fi
 # The served combinations: the force forecast OR the envelope (every task), OR the CNN ensemble
 # (the presets' on Arm Manipulation; here on the same Feeding bundles, for its cost)
 for partner in envelope cnn_ensemble; do

@@ -6,12 +6,13 @@ import json
 import numpy as np
 import pytest
 from replay_buffers import write_replay_buffer
-from synthetic_episodes import episodes
+from synthetic_episodes import episodes, progress_rollouts
 
 from policystop.bundle import load_bundle, read_manifest
-from policystop.data import Episode, EpisodeWriter, StoreError
+from policystop.data import Episode, EpisodeStore, EpisodeWriter, StoreError
 from policystop.commands.detectors import data_sha256, register
-from policystop.detectors import Trajectory
+from policystop.detectors import Trajectory, score_episodes
+from policystop.policy.labels import SAFETY_LIMITS
 
 
 def write_store(path, trajectories, success, unsafe=None):
@@ -146,6 +147,58 @@ def test_progress_lag_is_refused_before_any_training_without_rollouts(tmp_path, 
         run(["train-detectors", "--data", str(demos), "--kinds", "envelope,progress_lag",
              "--out", str(tmp_path / "models")])
     assert not (tmp_path / "models").exists()  # refused up front, not after the envelope
+
+
+def test_config_overrides_a_kinds_fields_and_is_recorded_in_its_bundle(tmp_path, capsys):
+    demos, rollouts = tmp_path / "demos.zarr", tmp_path / "rollouts.zarr"
+    write_store(demos, episodes(seed=24, n=20), [True] * 20)
+    with EpisodeWriter(rollouts, mode="w") as writer:
+        for i, e in enumerate(progress_rollouts(seed=25, n=6)):
+            # a rollout records every safety signal beside the progress
+            signals = {name: np.zeros(len(e.obs)) for name in SAFETY_LIMITS}
+            writer.append(Episode(state=e.obs, action=e.act, data={**signals, **e.signals},
+                                  meta={"seed": i, "success": True}))
+    rate = {"score": "rate", "start_at": 0.02, "rate_smoothing": 5.0}
+    common = ["--data", str(demos), "--kinds", "progress_lag", "--dynamics", str(rollouts),
+              "--epochs-scale", "0.005"]
+    assert run(["train-detectors", *common, "--out", str(tmp_path / "rate"),
+                "--config", json.dumps(rate)]) == 0
+    assert run(["train-detectors", *common, "--out", str(tmp_path / "lag")]) == 0
+    config = read_manifest(tmp_path / "rate" / "progress_lag").training["config"]
+    assert {k: config[k] for k in rate} == rate
+    assert read_manifest(tmp_path / "lag" / "progress_lag").training["config"]["score"] == "lag"
+    # the same fit (seeded), scored differently
+    episode = Trajectory.of(next(iter(EpisodeStore(rollouts))))
+    scored = []
+    for name in ("rate", "lag"):
+        module, manifest = load_bundle(tmp_path / name / "progress_lag")
+        scored += score_episodes(module, [episode], manifest.aggregation, manifest.max_horizon)
+    assert not np.allclose(*scored)
+
+
+@pytest.mark.parametrize("kinds, config, reason", [
+    ("progress_lag", '{"score": "rate", "smoothing": 5}',
+     "progress_lag has no configuration field smoothing"),
+    ("progress_lag", '{"score": "speed"}', "progress_lag score 'speed' is neither 'lag' nor 'rate'"),
+    # the fields apply to every kind listed: the envelope has no score
+    ("envelope,progress_lag", '{"score": "rate"}', "envelope has no configuration field score"),
+])
+def test_a_config_the_kind_cannot_take_is_refused_before_any_training(tmp_path, kinds, config,
+                                                                      reason):
+    demos, rollouts = tmp_path / "demos.zarr", tmp_path / "rollouts.zarr"
+    write_store(demos, episodes(seed=24, n=20), [True] * 20)
+    write_store(rollouts, episodes(seed=25, n=6), [True] * 6)
+    with pytest.raises(SystemExit, match=reason):
+        run(["train-detectors", "--data", str(demos), "--kinds", kinds,
+             "--dynamics", str(rollouts), "--out", str(tmp_path / "models"), "--config", config])
+    assert not (tmp_path / "models").exists()
+
+
+@pytest.mark.parametrize("config", ["{not json", '["score", "rate"]'])
+def test_config_must_be_a_json_object(config, capsys):
+    with pytest.raises(SystemExit):
+        run(["train-detectors", "--data", "d.zarr", "--out", "m", "--config", config])
+    assert "--config" in capsys.readouterr().err
 
 
 def test_train_and_calibrate_on_the_studys_plain_replay_buffer(tmp_path, capsys):

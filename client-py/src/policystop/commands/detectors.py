@@ -2,6 +2,8 @@
 
     policystop train-detectors --data demos.zarr --kinds all --out models/feeding/ --seed 0 \
         --dynamics rollouts.zarr
+    policystop train-detectors --data demos.zarr --kinds progress_lag --dynamics rollouts.zarr \
+        --config '{"score": "rate", "start_at": 0.05, "rate_smoothing": 20.0}' --out models/bb/
     policystop combine --detector models/feeding/force_forecast --partner models/feeding/envelope \
         --out models/feeding/force_forecast_or_envelope
     policystop calibrate --bundles models/feeding/ --episodes held-out.zarr --source demonstrations
@@ -44,6 +46,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "that learn the task's dynamics from them (plan_forecast, "
                             "force_forecast; progress_lag needs them); their labels are never "
                             "read")
+    train.add_argument("--config", type=parse_config, default={}, metavar="JSON",
+                       help="fields of the kinds' configuration to override, as a JSON object "
+                            "(the presets' detector_overrides), e.g. "
+                            "'{\"score\": \"rate\"}' for progress_lag; every kind in --kinds "
+                            "must have them")
     train.set_defaults(func=train_detectors_command)
 
     combine = subparsers.add_parser(
@@ -102,8 +109,33 @@ def parse_kinds(text: str) -> list[str]:
     return kinds
 
 
+def parse_config(text: str) -> dict:
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"not JSON: {e}") from None
+    if not isinstance(config, dict):
+        raise argparse.ArgumentTypeError("must be a JSON object of configuration fields")
+    return config
+
+
+def make_configured(kind: str, epochs_scale: float, config: dict):
+    """`make_detector` with `config`'s fields, refused by name when `kind` has none of one."""
+    fields = DETECTORS[kind].config_class.__dataclass_fields__
+    unknown = sorted(set(config) - set(fields))
+    if unknown:
+        raise SystemExit(f"{kind} has no configuration field {', '.join(unknown)}; "
+                         f"its fields: {', '.join(fields)}")
+    try:
+        return make_detector(kind, **{"epochs_scale": epochs_scale, **config})
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"{kind}: invalid --config: {e}") from None
+
+
 def train_detectors_command(args: argparse.Namespace) -> int:
     kinds = parse_kinds(args.kinds)
+    for kind in kinds:   # refused before any data is read or anything trained
+        make_configured(kind, args.epochs_scale, args.config)
     needing = [k for k in kinds if DETECTORS[k].requires_dynamics]
     if needing and not args.dynamics:
         raise SystemExit(f"{', '.join(needing)} learn from unlabelled policy rollouts: give "
@@ -117,7 +149,7 @@ def train_detectors_command(args: argparse.Namespace) -> int:
     learnt_from = (dict(dynamics=str(args.dynamics), dynamics_sha256=data_sha256(dynamics))
                    if dynamics else {})
     for kind in kinds:
-        detector = make_detector(kind, epochs_scale=args.epochs_scale)
+        detector = make_configured(kind, args.epochs_scale, args.config)
         learns = detector.learns_dynamics
         info = detector.fit(train, val, seed=args.seed, dynamics=dynamics if learns else ())
         path = detector.export(Path(args.out) / kind,

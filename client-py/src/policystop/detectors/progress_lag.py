@@ -51,6 +51,12 @@ from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajec
 from policystop.detectors.mlp_ensemble import EnsembleMLP
 
 PROGRESS_SIGNAL = "progress"
+SCORES = ("lag", "rate")
+
+
+def check_score(score: str) -> None:
+    if score not in SCORES:
+        raise ValueError(f"progress_lag score {score!r} is neither 'lag' nor 'rate'")
 
 
 @dataclasses.dataclass
@@ -72,6 +78,9 @@ class ProgressLagConfig(DetectorConfig):
     score: str = "lag"
     start_at: float = 0.05
     rate_smoothing: float = 10.0  # steps added to the time since the start (a rate over 1 step is noise)
+
+    def __post_init__(self) -> None:
+        check_score(self.score)   # refused before a fit, not after it
 
 
 def progress_rate(total: torch.Tensor, started: torch.Tensor, t: torch.Tensor, start_at: float,
@@ -95,8 +104,7 @@ class ProgressLagScorer(nn.Module):
                  horizon: int, score: str = "lag", start_at: float = 0.05,
                  rate_smoothing: float = 10.0):
         super().__init__()
-        if score not in ("lag", "rate"):
-            raise ValueError(f"progress_lag score {score!r} is neither 'lag' nor 'rate'")
+        check_score(score)
         self.scaler = scaler
         self.model = model.double()
         self.horizon = horizon
