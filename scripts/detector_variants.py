@@ -17,7 +17,9 @@ prints:
 
 With `--pairs force_forecast+mlp_ensemble,...` it evaluates combinations instead, as the benchmark
 makes them (each component with the preset's config for the task, alpha split between them), each
-pair beside its components alone at alpha.
+pair beside its components alone at alpha. `--bundle DIR` scores a trained bundle as it is (the
+benchmark's own, say) in the same terms, and `--configs '[]'` with `--progress-bound` runs no fit:
+the estimate the benchmark served beside the bound, in seconds.
 
 The test rollouts are never read. The thresholds come from the same rollouts' safe successes, so
 the false stops printed here are optimistic; the positives' numbers are not (no positive sets a
@@ -37,6 +39,7 @@ import numpy as np
 import torch
 
 from policystop.benchmark.presets import PRESETS
+from policystop.bundle import load_bundle
 from policystop.calibrate import alpha_split, functional_conformal
 from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
@@ -183,6 +186,19 @@ def recorded_progress_bounds(rollouts: EpisodeStore, alpha: float, seed: int,
             for name in ("lag", "rate")]
 
 
+def bundle_outcomes(path: Path, rollouts: EpisodeStore, alpha: float, seed: int,
+                    split_seeds: list[int]) -> dict:
+    """A trained bundle's scores (the benchmark's, say) calibrated in-sample on the rollouts as a
+    variant's are: the estimate the benchmark served, beside the bound, without a refit."""
+    module, manifest = load_bundle(path)
+    scores = score_episodes(module, [Trajectory.of(e) for e in rollouts], manifest.aggregation,
+                            plan_steps=manifest.plan_steps)
+    return {"kind": manifest.kind, "config": {"bundle": str(path),
+                                              **manifest.training.get("config", {})},
+            "seconds": 0.0, **calibrated_outcomes(scores, rollouts, alpha, seed),
+            **split_seed_outcomes(scores, rollouts, alpha, split_seeds)}
+
+
 def split_seed_outcomes(scores: list[np.ndarray], rollouts: EpisodeStore, alpha: float,
                         split_seeds: list[int]) -> dict:
     """The failures stopped before step 100 and the safe successes stopped, calibrated on each
@@ -299,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
                         default=[], metavar="S,...",
                         help="also calibrate on these seeds' draws of the band and conformal "
                              "halves, and print the failures each stops before step 100")
+    parser.add_argument("--bundle", type=Path, action="append", default=[], metavar="DIR",
+                        help="also score this trained bundle (e.g. the benchmark's "
+                             "WORKDIR/models/TASK-KIND) without fitting; repeatable")
     parser.add_argument("--out", type=Path, help="JSON file of every variant's numbers")
     parser.add_argument("--dynamics", type=Path,
                         help="unlabelled policy rollouts (a store on other seeds than the "
@@ -317,6 +336,9 @@ def main(argv: list[str] | None = None) -> int:
         for result in recorded_progress_bounds(rollouts, args.alpha, args.seed, args.split_seeds):
             results.append(result)
             print_result(result)
+    for path in args.bundle:
+        results.append(bundle_outcomes(path, rollouts, args.alpha, args.seed, args.split_seeds))
+        print_result(results[-1])
     if args.pairs:
         preset, fitted = PRESETS[args.preset], {}
         for pair in (tuple(p.split("+")) for p in args.pairs.split(",")):
@@ -343,10 +365,10 @@ def main(argv: list[str] | None = None) -> int:
             results.append(result)
             print_result(result)
     for kind in args.kinds.split(","):
-        if not any(r["kind"] == kind for r in results):
-            continue  # every variant needs --dynamics
-        best = max((r for r in results if r["kind"] == kind),
-                   key=lambda r: criterion(kind, r, args.alpha))
+        fitted = [r for r in results if r["kind"] == kind and "bundle" not in r["config"]]
+        if not fitted:
+            continue  # every variant needs --dynamics (a --bundle is scored, not selected)
+        best = max(fitted, key=lambda r: criterion(kind, r, args.alpha))
         print(f"selected {kind}: {json.dumps(best['config'])}")
     write_results(args, results)
     return 0
