@@ -22,7 +22,8 @@ import numpy as np
 from policystop.bundle import CALIBRATION_SOURCES, MANIFEST_FILE, Calibration, read_manifest
 from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle, false_stop_probability
 from policystop.data import EpisodeStore
-from policystop.detectors import DETECTORS, KINDS, Trajectory, make_detector, split_train_val
+from policystop.detectors import (DETECTORS, KINDS, Detector, Trajectory, make_detector,
+                                  split_train_val)
 from policystop.detectors.combination import combine_bundles
 from policystop.policy.labels import is_normal
 
@@ -119,7 +120,7 @@ def parse_config(text: str) -> dict:
     return config
 
 
-def make_configured(kind: str, epochs_scale: float, config: dict):
+def make_configured(kind: str, epochs_scale: float, config: dict) -> Detector:
     """`make_detector` with `config`'s fields, refused by name when `kind` has none of one."""
     fields = DETECTORS[kind].config_class.__dataclass_fields__
     unknown = sorted(set(config) - set(fields))
