@@ -133,6 +133,13 @@ ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_m
 BED_BATHING_PROGRESS_RATE = {"bed_bathing": {"progress_lag": {
     "score": "rate", "start_at": 0.05, "rate_smoothing": 20.0}}}
 DETECTOR_OVERRIDES = {**ARM_SAFETY_MARGIN, **BED_BATHING_PROGRESS_RATE}
+# At the embedded default's epochs scale (0.1: 200 epochs) the increments were still improving at
+# the end (best epoch 188-191 of 200, seeds 0 and 1); twice the epochs (validation, seed 1's 1000
+# calibration rollouts: 444 of 764 failures stopped before step 100 against 350, 21 of 234 safe
+# successes against 22; docs/results/stop-before-harm.md, "A longer fit"). The paper preset's
+# scale 1.0 already gives 2000.
+SMALL_DETECTOR_OVERRIDES = {**DETECTOR_OVERRIDES, "bed_bathing": {"progress_lag": {
+    **BED_BATHING_PROGRESS_RATE["bed_bathing"]["progress_lag"], "epochs": 4000}}}
 
 PRESETS = {
     # Every stage and every report file at the least size that runs them; the numbers mean
@@ -168,7 +175,7 @@ PRESETS = {
                         "arm_manipulation": {"learning_rate": 3e-4}}),
                     test_episodes=60, calibration_episodes=200, detector_epochs_scale=0.1,
                     guard_episodes=30, alpha=0.1, calibration_source="rollouts",
-                    dynamics_episodes=200, detector_overrides=DETECTOR_OVERRIDES,
+                    dynamics_episodes=200, detector_overrides=SMALL_DETECTOR_OVERRIDES,
                     # without plan_forecast, which the force forecast superseded on the validation
                     # rollouts (79 of 149 impacts stopped before the harm against 16,
                     # docs/results/stop-before-harm.md), to keep the main job within 20 minutes
