@@ -157,9 +157,16 @@ def evaluate_variant(kind: str, config: dict, train: list, val: list, rollouts: 
                      split_seeds: list[int] = ()) -> dict:
     detector, seconds = fit(kind, config, train, val, seed, dynamics, epochs_scale)
     scores = prefix_scores(detector, [Trajectory.of(e) for e in rollouts])
+    return scored_result(kind, config, seconds, scores, rollouts, alpha, seed, list(split_seeds))
+
+
+def scored_result(kind: str, config: dict, seconds: float, scores: list[np.ndarray],
+                  rollouts: EpisodeStore, alpha: float, seed: int, split_seeds: list[int]) -> dict:
+    """One printed and written result: what `scores` do calibrated on the rollouts' safe
+    successes (the benchmark's draw, and each of `split_seeds`')."""
     return {"kind": kind, "config": config, "seconds": seconds,
             **calibrated_outcomes(scores, rollouts, alpha, seed),
-            **split_seed_outcomes(scores, rollouts, alpha, list(split_seeds))}
+            **split_seed_outcomes(scores, rollouts, alpha, split_seeds)}
 
 
 def recorded_progress_bounds(rollouts: EpisodeStore, alpha: float, seed: int,
@@ -179,11 +186,10 @@ def recorded_progress_bounds(rollouts: EpisodeStore, alpha: float, seed: int,
                                           rate.rate_smoothing)
             steps.append(float(step))
         scores["rate"].append(np.array(steps))
-    config = {"score": rate.score, "start_at": rate.start_at, "rate_smoothing": rate.rate_smoothing}
-    return [{"kind": "recorded_progress (bound)", "config": {"score": "lag"} if name == "lag"
-             else config, "seconds": 0.0, **calibrated_outcomes(scores[name], rollouts, alpha, seed),
-             **split_seed_outcomes(scores[name], rollouts, alpha, split_seeds)}
-            for name in ("lag", "rate")]
+    configs = {"lag": {"score": "lag"}, "rate": {"score": rate.score, "start_at": rate.start_at,
+                                                 "rate_smoothing": rate.rate_smoothing}}
+    return [scored_result("recorded_progress (bound)", configs[name], 0.0, scores[name], rollouts,
+                          alpha, seed, split_seeds) for name in ("lag", "rate")]
 
 
 def bundle_outcomes(path: Path, rollouts: EpisodeStore, alpha: float, seed: int,
@@ -193,10 +199,8 @@ def bundle_outcomes(path: Path, rollouts: EpisodeStore, alpha: float, seed: int,
     module, manifest = load_bundle(path)
     scores = score_episodes(module, [Trajectory.of(e) for e in rollouts], manifest.aggregation,
                             plan_steps=manifest.plan_steps)
-    return {"kind": manifest.kind, "config": {"bundle": str(path),
-                                              **manifest.training.get("config", {})},
-            "seconds": 0.0, **calibrated_outcomes(scores, rollouts, alpha, seed),
-            **split_seed_outcomes(scores, rollouts, alpha, split_seeds)}
+    config = {"bundle": str(path), **manifest.training.get("config", {})}
+    return scored_result(manifest.kind, config, 0.0, scores, rollouts, alpha, seed, split_seeds)
 
 
 def split_seed_outcomes(scores: list[np.ndarray], rollouts: EpisodeStore, alpha: float,

@@ -135,8 +135,8 @@ def make_configured(kind: str, epochs_scale: float, config: dict) -> Detector:
 
 def train_detectors_command(args: argparse.Namespace) -> int:
     kinds = parse_kinds(args.kinds)
-    for kind in kinds:   # refused before any data is read or anything trained
-        make_configured(kind, args.epochs_scale, args.config)
+    # made (and a bad --config refused) before any data is read or anything trained
+    detectors = {kind: make_configured(kind, args.epochs_scale, args.config) for kind in kinds}
     needing = [k for k in kinds if DETECTORS[k].requires_dynamics]
     if needing and not args.dynamics:
         raise SystemExit(f"{', '.join(needing)} learn from unlabelled policy rollouts: give "
@@ -149,8 +149,7 @@ def train_detectors_command(args: argparse.Namespace) -> int:
     dynamics = [Trajectory.of(e) for e in EpisodeStore(args.dynamics)] if args.dynamics else []
     learnt_from = (dict(dynamics=str(args.dynamics), dynamics_sha256=data_sha256(dynamics))
                    if dynamics else {})
-    for kind in kinds:
-        detector = make_configured(kind, args.epochs_scale, args.config)
+    for kind, detector in detectors.items():
         learns = detector.learns_dynamics
         info = detector.fit(train, val, seed=args.seed, dynamics=dynamics if learns else ())
         path = detector.export(Path(args.out) / kind,
