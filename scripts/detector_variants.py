@@ -45,7 +45,7 @@ from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.detectors.base import Detector
 from policystop.detectors.combination import EitherScorer, act_width
-from policystop.detectors.progress_lag import ProgressLagConfig, ProgressLagScorer, progress_rate
+from policystop.detectors.progress_lag import ProgressLagScorer, progress_rate
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
 from policystop.metrics import MILESTONES, lead_times, stop_steps, time_matched_metrics
@@ -169,27 +169,45 @@ def scored_result(kind: str, config: dict, seconds: float, scores: list[np.ndarr
             **split_seed_outcomes(scores, rollouts, alpha, split_seeds)}
 
 
+def bound_scorings() -> list[dict]:
+    """Every way the progress_lag variants score their estimate (`SCORING_FIELDS`), once each:
+    the bound is scored the same ways, so each scoring has its ceiling beside it."""
+    scorings = []
+    for config in VARIANTS["progress_lag"]:
+        scoring = {"score": config.get("score", "lag"),
+                   **{k: config[k] for k in SCORING_FIELDS["progress_lag"][1:] if k in config}}
+        if scoring not in scorings:
+            scorings.append(scoring)
+    return scorings
+
+
 def recorded_progress_bounds(rollouts: EpisodeStore, alpha: float, seed: int,
                              split_seeds: list[int]) -> list[dict]:
     """What a perfect progress estimate would do: the progress the env recorded after the action
-    before step t (what `progress_lag` sums) scored as the lag, 1 - it, and as the rate (the
-    preset's Bed Bathing settings, `progress_lag.progress_rate`), each calibrated the same way.
-    Not a detector (it reads the ground truth); the bound on what estimating progress can give."""
+    before step t (what `progress_lag` sums) scored as the lag, 1 - it, and as the rate
+    (`progress_lag.progress_rate`) with each start and smoothing the variants try, each calibrated
+    the same way. Not a detector (it reads the ground truth); the bound on what estimating
+    progress can give."""
     recorded = [np.r_[0.0, np.asarray(e.data["progress"], np.float64)[:-1]] for e in rollouts]
-    rate = ProgressLagConfig(**PRESETS["small"].detector_config("bed_bathing", "progress_lag"))
-    scores = {"lag": [1.0 - p for p in recorded], "rate": []}
-    for p in recorded:
-        total = torch.as_tensor(p, dtype=torch.float32)[:, None]
-        started, steps = torch.zeros(1), []
-        for t in range(len(p)):
-            step, started = progress_rate(total[t], started, torch.tensor([t]), rate.start_at,
-                                          rate.rate_smoothing)
-            steps.append(float(step))
-        scores["rate"].append(np.array(steps))
-    configs = {"lag": {"score": "lag"}, "rate": {"score": rate.score, "start_at": rate.start_at,
-                                                 "rate_smoothing": rate.rate_smoothing}}
-    return [scored_result("recorded_progress (bound)", configs[name], 0.0, scores[name], rollouts,
-                          alpha, seed, split_seeds) for name in ("lag", "rate")]
+    results = []
+    for scoring in bound_scorings():
+        if scoring["score"] == "lag":
+            scores = [1.0 - p for p in recorded]
+        else:
+            scores = [rate_of(p, scoring["start_at"], scoring["rate_smoothing"]) for p in recorded]
+        results.append(scored_result("recorded_progress (bound)", scoring, 0.0, scores, rollouts,
+                                     alpha, seed, split_seeds))
+    return results
+
+
+def rate_of(progress: np.ndarray, start_at: float, smoothing: float) -> np.ndarray:
+    """The rate score of every step of one episode's progress, as `progress_lag` streams it."""
+    total = torch.as_tensor(progress, dtype=torch.float32)[:, None]
+    started, steps = torch.zeros(1), []
+    for t in range(len(progress)):
+        step, started = progress_rate(total[t], started, torch.tensor([t]), start_at, smoothing)
+        steps.append(float(step))
+    return np.array(steps)
 
 
 def bundle_outcomes(path: Path, rollouts: EpisodeStore, alpha: float, seed: int,
