@@ -174,8 +174,8 @@ def bound_scorings() -> list[dict]:
     the bound is scored the same ways, so each scoring has its ceiling beside it."""
     scorings = []
     for config in VARIANTS["progress_lag"]:
-        scoring = {"score": config.get("score", "lag"),
-                   **{k: config[k] for k in SCORING_FIELDS["progress_lag"][1:] if k in config}}
+        scoring = {"score": "lag",
+                   **{k: config[k] for k in SCORING_FIELDS["progress_lag"] if k in config}}
         if scoring not in scorings:
             scorings.append(scoring)
     return scorings
