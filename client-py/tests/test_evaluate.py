@@ -118,7 +118,8 @@ def test_the_benchmark_summary_states_the_time_matched_numbers_and_the_verdict()
 
     evaluation = reported_evaluation(np.random.default_rng(5))
     text = summary_markdown({"preset": "small", "tasks": ["feeding"], "seed": 0,
-                             "seeds": {"test": [0, 69], "calibration": "20 %"},
+                             "seeds": {"test": [0, 69], "calibration": {"feeding": "20 %"},
+                                       "dynamics": {"feeding": "none"}},
                              "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
                              "seconds": 1.0, "results": {"feeding": {
                                  "evaluation": summary(evaluation), "deployment": [],
@@ -198,7 +199,8 @@ def test_a_one_class_test_set_says_so_and_claims_no_agreement(tmp_path):
     assert "within 0.10" not in paper_text
 
     lines = summary_markdown({"preset": "smoke", "tasks": ["feeding"], "seed": 0,
-                              "seeds": {"test": [0, 5], "calibration": "20 %"},
+                              "seeds": {"test": [0, 5], "calibration": {"feeding": "20 %"},
+                                        "dynamics": {"feeding": "none"}},
                               "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
                               "seconds": 1.0, "results": {"feeding": {
                                   "evaluation": summary(evaluation), "deployment": [],

@@ -312,7 +312,8 @@ def test_the_summary_states_the_demonstration_source():
               "demonstrations": {"episodes": 20, "kind": "labelled", "note": "",
                                  "source": "a PPO expert ... (source: ppo:0123456789ab)"}}
     text = summary_markdown({"preset": "smoke", "tasks": [TASK], "seed": 0,
-                             "seeds": {"test": [0, 3], "calibration": "45 %"},
+                             "seeds": {"test": [0, 3], "calibration": {TASK: "45 %"},
+                                       "dynamics": {TASK: "none"}},
                              "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
                              "seconds": 1.0, "results": {TASK: result}})
     assert "Demonstration source: a PPO expert ... (source: ppo:0123456789ab)." in text

@@ -79,3 +79,51 @@ def test_more_calibration_and_dynamics_rollouts_reach_the_detector_stages(tmp_pa
     for flag in ("--calibration-episodes", "--dynamics-episodes", "--guard-episodes"):
         with pytest.raises(SystemExit, match=f"{flag} must be at least 1"):
             main(["benchmark", flag, "0", "--workdir", str(tmp_path)])
+
+
+def test_a_task_takes_its_own_counts_and_the_command_line_overrides_them(tmp_path):
+    shipped = BenchmarkConfig(preset_name="small", tasks=("feeding", "bed_bathing"),
+                              workdir=tmp_path)
+    bathing = TaskPaths(tmp_path / "bed_bathing", tmp_path / "models", "bed_bathing")
+    feeding = TaskPaths(tmp_path / "feeding", tmp_path / "models", "feeding")
+    params = lambda config, paths, kind: detector_stage(paths, config, kind).params  # noqa: E731
+    # Bed Bathing calibrates on and learns from 1000 rollouts, the other tasks on the preset's 200
+    assert params(shipped, bathing, "progress_lag")["calibration"][1] == 1000
+    assert params(shipped, bathing, "progress_lag")["dynamics"] == 1000
+    assert params(shipped, feeding, "force_forecast")["calibration"][1] == 200
+    assert params(shipped, feeding, "force_forecast")["dynamics"] == 200
+    # a count given on the command line is every task's, the task's own included; the counts
+    # not given stay the task's
+    fewer = BenchmarkConfig(preset_name="small", calibration_episodes=400, workdir=tmp_path)
+    assert params(fewer, bathing, "progress_lag")["calibration"][1] == 400
+    assert params(fewer, feeding, "force_forecast")["calibration"][1] == 400
+    assert params(fewer, bathing, "progress_lag")["dynamics"] == 1000
+    assert fewer.preset.task_counts == {"bed_bathing": {"dynamics_episodes": 1000}}
+    # the summary's seed ranges are each task's
+    from policystop.benchmark.reports import benchmark_summary
+
+    seeds = benchmark_summary(shipped, {}, 0.0)["seeds"]
+    assert seeds["calibration"] == {"feeding": [200_000, 200_199],
+                                    "bed_bathing": [200_000, 200_999]}
+    assert seeds["dynamics"]["bed_bathing"] == [300_000, 300_999]
+    assert benchmark_summary(BenchmarkConfig(preset_name="smoke"), {}, 0.0)["seeds"][
+        "calibration"] == {"feeding": "45% of the demonstrations held out"}
+    with pytest.raises(ValueError, match="task counts on feeding for \\['test_episodes'\\]"):
+        replace(PRESETS["small"], task_counts={"feeding": {"test_episodes": 10}})
+
+
+def test_overrides_merge_per_kind():
+    merged = presets.merge_overrides(
+        {"bed_bathing": {"progress_lag": {"score": "rate", "epochs": 2000}}},
+        {"bed_bathing": {"progress_lag": {"epochs": 4000}, "envelope": {"quantile": 0.9}}},
+        OVERRIDE)
+    assert merged == {"bed_bathing": {"progress_lag": {"score": "rate", "epochs": 4000},
+                                      "envelope": {"quantile": 0.9}},
+                      **OVERRIDE}
+    # the embedded default's longer fit keeps the rate and the other tasks' overrides
+    small = PRESETS["small"]
+    assert small.detector_config("bed_bathing", "progress_lag") == {
+        **presets.BED_BATHING_PROGRESS_RATE["bed_bathing"]["progress_lag"], "epochs": 4000}
+    assert small.detector_config("arm_manipulation", "force_forecast") == {
+        "target": "safety_margin"}
+    assert PRESETS["paper"].detector_config("bed_bathing", "progress_lag").get("epochs") is None

@@ -41,7 +41,8 @@ def test_the_summary_names_replay_buffer_demonstrations():
                                  "note": "demos.zarr: a plain replay buffer (...): its 20 "
                                          "episodes are treated as successful demonstrations"}}
     text = summary_markdown({"preset": "smoke", "tasks": ["feeding"], "seed": 0,
-                             "seeds": {"test": [0, 3], "calibration": "45 %"},
+                             "seeds": {"test": [0, 3], "calibration": {"feeding": "45 %"},
+                                       "dynamics": {"feeding": "none"}},
                              "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
                              "seconds": 1.0, "results": {"feeding": result}})
     assert ("Demonstrations: demos.zarr: a plain replay buffer (...): its 20 episodes are treated "
@@ -50,5 +51,6 @@ def test_the_summary_names_replay_buffer_demonstrations():
     labelled = {**result, "demonstrations": {**result["demonstrations"], "kind": "labelled"}}
     assert "Demonstrations:" not in summary_markdown(
         {"preset": "smoke", "tasks": ["feeding"], "seed": 0, "seeds": {"test": [0, 3],
-         "calibration": "45 %"}, "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
+         "calibration": {"feeding": "45 %"}, "dynamics": {"feeding": "none"}},
+         "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
          "seconds": 1.0, "results": {"feeding": labelled}})

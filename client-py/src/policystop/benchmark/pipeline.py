@@ -49,7 +49,8 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     from policystop.policy.rollout import rollout
     from policystop.policy.train import train
 
-    preset, task, seed, workers = config.preset, paths.task, config.seed, config.workers
+    task, seed, workers = paths.task, config.seed, config.workers
+    preset = config.preset_for(task)
     n_demos, iters = preset.demos[task], preset.policy_iters[task]
     overrides = preset.policy_overrides.get(task, {})
     source = config.demonstration_source
@@ -102,7 +103,7 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
 def detector_stage(paths: TaskPaths, config: BenchmarkConfig, kind: str) -> Stage:
     from policystop.detectors import DETECTORS
 
-    preset = config.preset
+    preset = config.preset_for(paths.task)
     learns = preset.dynamics_episodes > 0 and DETECTORS[kind].learns_dynamics
     demonstrations = demonstration_params(config)
     return Stage(paths, f"detector-{kind}", {"env": env_id_of(paths.task),
@@ -138,7 +139,7 @@ def detector_episodes(paths: TaskPaths, config: BenchmarkConfig) -> tuple[list, 
     from policystop.detectors import Trajectory, split_train_val
     from policystop.policy.labels import is_normal
 
-    preset, seed = config.preset, config.seed
+    preset, seed = config.preset_for(paths.task), config.seed
     store = EpisodeStore(paths.demos)
     if store.is_plain_replay_buffer:
         log(f"{paths.task}: {store.describe()}")
@@ -157,7 +158,7 @@ def train_detectors(paths: TaskPaths, config: BenchmarkConfig, kinds: list[str])
     from policystop.data import EpisodeStore
     from policystop.detectors import Trajectory, make_detector, split_train_val
 
-    preset, seed = config.preset, config.seed
+    preset, seed = config.preset_for(paths.task), config.seed
     demos, calibration = detector_episodes(paths, config)
     train_set, val_set = split_train_val(demos, 0.1, seed)
     for kind in kinds:
@@ -197,7 +198,7 @@ def prepare_combinations(paths: TaskPaths, config: BenchmarkConfig) -> None:
     from policystop.calibrate import calibrate_bundle
     from policystop.detectors.combination import combine_bundles
 
-    preset = config.preset
+    preset = config.preset_for(paths.task)
     for combination in preset.combinations_for(paths.task):
         def combine_and_calibrate(combination: Combination = combination) -> None:
             _, calibration = detector_episodes(paths, config)
@@ -222,7 +223,7 @@ def prepare_detectors(paths: TaskPaths, config: BenchmarkConfig) -> None:
     The kinds are independent, and their training steps are too small for a second intra-op
     thread to pay: a process per core keeps the cores busy on whole models instead.
     """
-    kinds, workers = config.preset.kinds_for(paths.task), config.workers
+    kinds, workers = config.preset_for(paths.task).kinds_for(paths.task), config.workers
     pending = [k for k in kinds if not detector_stage(paths, config, k).done()]
     if workers <= 1 or len(pending) <= 1:
         train_detectors(paths, config, list(kinds))
@@ -257,7 +258,8 @@ def evaluate_task(paths: TaskPaths, config: BenchmarkConfig, server: str) -> dic
     from policystop.guard import GuardSettings, deployment_row, guarded_rollouts
     from policystop.paper_reference import write_comparison
 
-    preset, task, token = config.preset, paths.task, config.token
+    task, token = paths.task, config.token
+    preset = config.preset_for(task)
     names = [paths.bundle(k).name for k in preset.detectors(task)]
     task_report = config.report / task
     with StopCheckClient(server, token=token) as client:

@@ -17,6 +17,10 @@ DYNAMICS_SEED_START = 300_000
 # "prepare": that and the calibrated bundles; "evaluate": what needs the server; "all": both.
 STAGE_GROUPS = ("all", "policy", "prepare", "evaluate")
 
+# the preset's counts that a task can set for itself (`Preset.task_counts`) and the command line
+# can override for every task (BenchmarkConfig's fields of these names)
+OVERRIDABLE_COUNTS = ("guard_episodes", "calibration_episodes", "dynamics_episodes")
+
 
 @dataclass(frozen=True)
 class Combination:
@@ -80,6 +84,9 @@ class Preset:
     combinations: tuple[Combination, ...] = (FORCE_FORECAST_OR_ENVELOPE, FORCE_FORECAST_OR_CNN_ARM)
     # kinds made on some tasks only ({kind: tasks}); a kind not named here is made on every task
     kind_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    # counts that differ from the preset's on a task ({task: {count: n}}, counts of
+    # OVERRIDABLE_COUNTS), each chosen on validation data; `for_task` applies them
+    task_counts: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for c in self.combinations:
@@ -97,6 +104,15 @@ class Preset:
             if unknown:
                 raise ValueError(f"detector overrides on {task} for {unknown}, none of the "
                                  f"preset's kinds")
+        for task, counts in self.task_counts.items():
+            unknown = [c for c in counts if c not in OVERRIDABLE_COUNTS]
+            if unknown:
+                raise ValueError(f"task counts on {task} for {unknown}, none of "
+                                 f"{', '.join(OVERRIDABLE_COUNTS)}")
+
+    def for_task(self, task: str) -> Preset:
+        """The preset with `task`'s own counts in place of its defaults."""
+        return replace(self, **self.task_counts.get(task, {}))
 
     def detector_config(self, task: str, kind: str) -> dict:
         """The fields of `kind`'s config that differ from its defaults on `task`."""
@@ -132,14 +148,27 @@ ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_m
 # docs/results/stop-before-harm.md, "The rate since the task began"). Our task only.
 BED_BATHING_PROGRESS_RATE = {"bed_bathing": {"progress_lag": {
     "score": "rate", "start_at": 0.05, "rate_smoothing": 20.0}}}
-DETECTOR_OVERRIDES = {**ARM_SAFETY_MARGIN, **BED_BATHING_PROGRESS_RATE}
+
+
+def merge_overrides(*overrides: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
+    """Detector overrides ({task: {kind: {field: value}}}) merged per task and kind, the later
+    ones' fields winning."""
+    merged: dict[str, dict[str, dict]] = {}
+    for override in overrides:
+        for task, kinds in override.items():
+            for kind, fields in kinds.items():
+                merged.setdefault(task, {}).setdefault(kind, {}).update(fields)
+    return merged
+
+
+DETECTOR_OVERRIDES = merge_overrides(ARM_SAFETY_MARGIN, BED_BATHING_PROGRESS_RATE)
 # At the embedded default's epochs scale (0.1: 200 epochs) the increments were still improving at
 # the end (best epoch 188-191 of 200, seeds 0 and 1); twice the epochs (validation, seed 1's 1000
 # calibration rollouts: 444 of 764 failures stopped before step 100 against 350, 21 of 234 safe
 # successes against 22; docs/results/stop-before-harm.md, "A longer fit"). The paper preset's
 # scale 1.0 already gives 2000.
-SMALL_DETECTOR_OVERRIDES = {**DETECTOR_OVERRIDES, "bed_bathing": {"progress_lag": {
-    **BED_BATHING_PROGRESS_RATE["bed_bathing"]["progress_lag"], "epochs": 4000}}}
+SMALL_DETECTOR_OVERRIDES = merge_overrides(DETECTOR_OVERRIDES,
+                                           {"bed_bathing": {"progress_lag": {"epochs": 4000}}})
 
 PRESETS = {
     # Every stage and every report file at the least size that runs them; the numbers mean
@@ -185,7 +214,16 @@ PRESETS = {
                     # where a failure is progress too slow (validation, Bed Bathing: 69 of 132
                     # calibration failures stopped before step 100, 7 of 65 safe successes;
                     # docs/results/stop-before-harm.md); not on Feeding, within its 20 minutes
-                    kind_tasks={"progress_lag": ("bed_bathing", "scratch_itch")}),
+                    kind_tasks={"progress_lag": ("bed_bathing", "scratch_itch")},
+                    # Bed Bathing's policy succeeds safely a quarter to a third of the time, so
+                    # 200 calibration rollouts give about 65 safe successes, 33 of them
+                    # conformal, each 3 % of the false-stop budget; the progress lag's band then
+                    # stopped 4 of 7 guarded safe successes on seed 0, one over the limit. 1000
+                    # give 230-320 (2 of 7 and 1 of 5 lost on seeds 0 and 1, within it;
+                    # docs/results/stop-before-harm.md, "A longer fit"), and the increments
+                    # learn from as many dynamics rollouts. Our task only, as the rate.
+                    task_counts={"bed_bathing": {"calibration_episodes": 1000,
+                                                 "dynamics_episodes": 1000}}),
     # The paper's sizes: Feeding 250 demonstrations, the others 1000; 200 test rollouts.
     "paper": Preset(demos=per_task({"feeding": 250, "bed_bathing": 1000, "scratch_itch": 1000,
                                     "arm_manipulation": 1000}),
@@ -205,9 +243,6 @@ PRESETS = {
                     detector_overrides=DETECTOR_OVERRIDES),
 }
 
-
-# the preset's counts that the command line can override (BenchmarkConfig's fields of these names)
-OVERRIDABLE_COUNTS = ("guard_episodes", "calibration_episodes", "dynamics_episodes")
 
 
 @dataclass(frozen=True)
@@ -239,11 +274,18 @@ class BenchmarkConfig:
 
     @property
     def preset(self) -> Preset:
+        """The preset with the command line's counts, which replace the tasks' own too."""
         preset = PRESETS[self.preset_name]
         for count in OVERRIDABLE_COUNTS:
             if getattr(self, count) is not None:
-                preset = replace(preset, **{count: getattr(self, count)})
+                preset = replace(preset, **{count: getattr(self, count)}, task_counts={
+                    task: {c: n for c, n in counts.items() if c != count}
+                    for task, counts in preset.task_counts.items()})
         return preset
+
+    def preset_for(self, task: str) -> Preset:
+        """What runs on `task`: the preset, its counts for the task, the command line's."""
+        return self.preset.for_task(task)
 
     @property
     def demonstration_source(self):

@@ -14,7 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from policystop.benchmark.presets import (CALIBRATION_SEED_START, DYNAMICS_SEED_START,
-                                          TEST_SEED_START, BenchmarkConfig)
+                                          TEST_SEED_START, BenchmarkConfig, Preset)
 from policystop.benchmark.stages import TaskPaths
 from policystop.envs.registry import describe_source
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
@@ -122,6 +122,17 @@ def versions() -> dict:
             "machine": platform.machine(), "processor_count": os.cpu_count()}
 
 
+def rollout_seeds(preset: Preset, rollouts: str) -> list[int] | str:
+    """The seed range of the preset's calibration or dynamics rollouts, or what stands in for it."""
+    if rollouts == "calibration":
+        if preset.calibration_source != "rollouts":
+            return f"{preset.calibration_holdout:.0%} of the demonstrations held out"
+        return [CALIBRATION_SEED_START, CALIBRATION_SEED_START + preset.calibration_episodes - 1]
+    if not preset.dynamics_episodes:
+        return "none"
+    return [DYNAMICS_SEED_START, DYNAMICS_SEED_START + preset.dynamics_episodes - 1]
+
+
 def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) -> dict:
     """summary.json: the run's preset and its values, seeds, versions and each task's results."""
     preset = config.preset
@@ -136,22 +147,16 @@ def benchmark_summary(config: BenchmarkConfig, results: dict, seconds: float) ->
                           if any(r.get("demonstrations", {}).get("kind") == "replay_buffer"
                                  for r in results.values()) else ""),
                       "test": [TEST_SEED_START, TEST_SEED_START + preset.test_episodes - 1],
-                      "calibration": (
-                          [CALIBRATION_SEED_START,
-                           CALIBRATION_SEED_START + preset.calibration_episodes - 1]
-                          if preset.calibration_source == "rollouts" else
-                          f"{preset.calibration_holdout:.0%} of the demonstrations held out"),
-                      "dynamics": ([DYNAMICS_SEED_START,
-                                    DYNAMICS_SEED_START + preset.dynamics_episodes - 1]
-                                   if preset.dynamics_episodes else "none")},
+                      # per task: a task's own counts can differ (`Preset.task_counts`)
+                      **{name: {task: rollout_seeds(config.preset_for(task), name)
+                                for task in config.tasks} for name in ("calibration", "dynamics")}},
             "versions": versions(), "seconds": round(seconds, 1), "results": results}
 
 
 def summary_markdown(summary: dict) -> str:
     lines = [f"# policystop benchmark ({summary['preset']})", "",
              f"Tasks: {', '.join(summary['tasks'])}; seed {summary['seed']}; test seeds "
-             f"{summary['seeds']['test']}; calibration seeds {summary['seeds']['calibration']}; "
-             f"dynamics seeds {summary['seeds'].get('dynamics', 'none')}; "
+             f"{summary['seeds']['test']}; "
              f"torch {summary['versions']['torch']}; commit {summary['versions']['git_commit'][:12]}; "
              f"{summary['seconds']:.0f} s.", ""]
     for task, result in summary["results"].items():
@@ -160,6 +165,8 @@ def summary_markdown(summary: dict) -> str:
         lines += [f"## {task}", ""]
         if task in summary.get("environments", {}):
             lines += [f"Environment: {summary['environments'][task]}.", ""]
+        lines += [f"Calibration seeds {summary['seeds']['calibration'][task]}; dynamics seeds "
+                  f"{summary['seeds']['dynamics'][task]}.", ""]
         if demos.get("source"):
             lines += [f"Demonstration source: {demos['source']}.", ""]
         if demos.get("kind") == "replay_buffer":
