@@ -85,7 +85,7 @@ class Preset:
     # kinds made on some tasks only ({kind: tasks}); a kind not named here is made on every task
     kind_tasks: dict[str, tuple[str, ...]] = field(default_factory=dict)
     # counts that differ from the preset's on a task ({task: {count: n}}, counts of
-    # OVERRIDABLE_COUNTS), each chosen on validation data; `for_task` applies them
+    # OVERRIDABLE_COUNTS); `for_task` applies them
     task_counts: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
