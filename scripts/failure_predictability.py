@@ -11,7 +11,8 @@ the episode's failure from step t's input, pooled over the steps up to `--max-st
 input at step t: the step count, the observation, its change since t - 1, and its history so far
 (the running mean and the running minimum and maximum of each feature); on Scratch Itch also the
 strokes at the itch read from the observation (steps near the itch, touching under and over the
-10 N limit, hovering, scratches as the env counts them).
+10 N limit, hovering, and scratches by the env's rule as far as the observation shows it: it
+does not say which body the tool touches).
 
 The scores, one per step, are calibrated as a served kind's are (`functional_conformal` on the
 safe successes at `--alpha`, in-sample as the variants'), and it prints the time-matched AUROC at
@@ -29,11 +30,10 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from policystop.calibrate import functional_conformal
 from policystop.data import EpisodeStore
-from policystop.horizon import MAX_EPISODE_STEPS
+from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.metrics import MILESTONES, stop_steps, time_matched_metrics
 from policystop.policy.labels import normal_mask
 
-EARLY = 100
 # Scratch Itch's observation (envs/scratch_itch.py): tool pos 3, tool quat 4, tool - itch 3, ...,
 # tool force 1; a scratch is a step within 2.5 cm of the itch, touching under 10 N, 1 cm on
 TOOL, TO_ITCH, FORCE = slice(0, 3), slice(7, 10), 29
@@ -42,7 +42,8 @@ SCRATCH_RADIUS, SCRATCH_MAX_FORCE, SCRATCH_MIN_MOVE = 0.025, 10.0, 0.01
 
 def strokes(obs: np.ndarray) -> np.ndarray:
     """[T, 5] counts so far of the steps near the itch, touching there under and over the limit,
-    hovering there, and of the scratches (the env's rule, read from the observation)."""
+    hovering there, and of the scratches (the env's rule read from the observation, which does
+    not say which body the tool touches: an approximation of the env's count)."""
     near = np.linalg.norm(obs[:, TO_ITCH], axis=1) < SCRATCH_RADIUS
     force = obs[:, FORCE]
     gentle = near & (force > 0) & (force < SCRATCH_MAX_FORCE)
@@ -120,9 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     calibration = functional_conformal([s for s, n in zip(scores, normal) if n], args.alpha,
                                        MAX_EPISODE_STEPS, "rollouts", seed=args.seed)
     stops = stop_steps(scores, calibration.thresholds)
-    early = sum(1 for s, f in zip(stops, failures) if f and 0 <= s < EARLY)
+    early = sum(1 for s, f in zip(stops, failures) if f and 0 <= s < EARLY_STOP_STEP)
     safe = sum(1 for s, n in zip(stops, normal) if n and s >= 0)
-    print(f"at alpha {args.alpha}: failures stopped before step {EARLY} {early} of "
+    print(f"at alpha {args.alpha}: failures stopped before step {EARLY_STOP_STEP} {early} of "
           f"{failures.sum()} ({early / failures.sum():.0%}); safe successes stopped {safe} of "
           f"{normal.sum()} (in-sample budget {args.alpha * normal.sum():.1f})")
     return 0
