@@ -163,7 +163,8 @@ def test_targets_are_judged_against_the_sampling_error():
     result = {"evaluation": summary(close_evaluation), "deployment": [],
               "paper_comparison": asdict(compare(close_evaluation, "scratch_itch"))}
     lines = summary_markdown({"preset": "paper", "tasks": ["scratch_itch"], "seed": 0,
-                              "seeds": {"test": [0, 199], "calibration": [0, 99]},
+                              "seeds": {"test": [0, 199], "calibration": {"scratch_itch": [0, 99]},
+                                        "dynamics": {"scratch_itch": "none"}},
                               "versions": {"torch": "2.13.0", "git_commit": "0" * 40},
                               "seconds": 1.0, "results": {"scratch_itch": result}}).splitlines()
     assert (f"- {flows.claim}: **no** (ours {flows.ours}; paper {flows.paper}); beyond sampling "
