@@ -30,14 +30,14 @@ from sklearn.ensemble import HistGradientBoostingClassifier
 
 from policystop.calibrate import functional_conformal
 from policystop.data import EpisodeStore
+from policystop.envs.scratch_itch import SCRATCH_MAX_FORCE, SCRATCH_MIN_MOVE, SCRATCH_RADIUS
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.metrics import MILESTONES, stop_steps, time_matched_metrics
 from policystop.policy.labels import normal_mask
 
 # Scratch Itch's observation (envs/scratch_itch.py): tool pos 3, tool quat 4, tool - itch 3, ...,
-# tool force 1; a scratch is a step within 2.5 cm of the itch, touching under 10 N, 1 cm on
+# tool force 1
 TOOL, TO_ITCH, FORCE = slice(0, 3), slice(7, 10), 29
-SCRATCH_RADIUS, SCRATCH_MAX_FORCE, SCRATCH_MIN_MOVE = 0.025, 10.0, 0.01
 
 
 def strokes(obs: np.ndarray) -> np.ndarray:
