@@ -133,7 +133,7 @@ def write_benchmarks_md(path: Path, results: list[dict], meta: dict, args) -> No
                 lines.append(f"| {d} | {r['sessions']} | {r['steps_buffered']} | "
                              f"{_fmt(r['rss_kib_per_session'], 1)} | {_fmt(r['buffered_kib_per_session'], 1)} | "
                              f"{_fmt(r['rss_kib_per_session_beyond_buffer'], 1)} | {met} |")
-    lines += ["", "Raw results: `bench/out/results/results.json` (one object per run).", "", END]
+    lines += ["", f"Raw results: `{Path(args.out) / 'results.json'}` (one object per run).", "", END]
     block = "\n".join(lines)
     text = path.read_text() if path.exists() else f"# Benchmarks\n\n{BEGIN}\n{END}\n"
     if BEGIN in text and END in text:
