@@ -1,0 +1,209 @@
+"""A first Bed Bathing demonstrator on the AssistiveGym fork, kept as a diagnosis (it does not
+succeed, so `policystop.experts.assistive` has none for the task; docs/assistive-gym.md).
+
+    python scripts/assistive_bed_bathing_attempt.py --assistive-gym PATH --seeds 0 1 2 \
+        [--posture plain|search] [--orientation start|surface] [--gain G] [--wipe-speed M]
+
+It lays the wiper's cloth (the link whose contacts the fork counts) on the right upper arm near
+the shoulder and wipes to the wrist and back on the other side of the top, regulating the tool's
+force on the person. `--posture search` gives the IK a null-space posture found by random
+restarts whose solutions at both ends of the arm keep the robot's links from the elbow on clear of
+the bed, the nightstand and the person (checked by resetting the joints, then undone);
+`--orientation surface` turns the cloth's face to the arm's surface instead of keeping its start
+orientation; `--gain` divides the joint error by G instead of the demonstrators' 0.25. Prints the
+geometry of the robot's mount, then per seed the targets counted against those a success needs,
+the tool's mean distance from its command while wiping, and the steps on which the person felt a
+force with none from the tool. Runs in the compatibility mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pybullet as pb
+
+from policystop.envs.assistive_gym import AssistiveGymAdapter
+from policystop.envs.geometry import frame_from_axes, horizontal, rotation_matrix
+from policystop.experts.base import Waypoint, WaypointExpert
+from policystop.experts.contact import PressRegulator
+from policystop.experts.runner import expert_seed
+
+UP = np.array([0.0, 0.0, 1.0])
+CLOTH_LINK = 1
+CLOTH_HALF_THICKNESS = 0.0025
+FIRST_CHECKED_LINK = 3  # from the elbow on: the Jaco's base sits inside the nightstand's top
+WIPE_END = 0.95
+
+
+def tool_pose_at_hand(env: AssistiveGymAdapter):
+    """The tool's pose that the hand's joint angles give (the tool body follows only through the
+    physics, so after a joint reset it has not moved yet)."""
+    return pb.multiplyTransforms(*env._ee_pose(), *env._tool_offset)
+
+
+def null_space_ik(env: AssistiveGymAdapter, position, orientation, rest, iterations=20):
+    robot, client = env.env.robot, env.env.id
+    ee = pb.multiplyTransforms(position, orientation, *pb.invertTransform(*env._tool_offset))
+    arm = dict(zip(robot.right_arm_joint_indices, range(len(rest))))
+    lower, upper, rests = [], [], []
+    for joint in range(pb.getNumJoints(robot.body, physicsClientId=client)):
+        if pb.getJointInfo(robot.body, joint, physicsClientId=client)[2] == pb.JOINT_FIXED:
+            continue
+        angle = pb.getJointState(robot.body, joint, physicsClientId=client)[0]
+        if joint in arm:  # the arm: its limits (continuous joints +-2 pi) and the posture
+            i = arm[joint]
+            lo, hi = robot.right_arm_lower_limits[i], robot.right_arm_upper_limits[i]
+            lower.append(lo if np.isfinite(lo) else -2 * np.pi)
+            upper.append(hi if np.isfinite(hi) else 2 * np.pi)
+            rests.append(float(rest[i]))
+        else:  # the gripper stays where it is
+            lower.append(angle - 1e-3)
+            upper.append(angle + 1e-3)
+            rests.append(angle)
+    solution = pb.calculateInverseKinematics(
+        robot.body, robot.right_end_effector, ee[0], ee[1], lowerLimits=lower, upperLimits=upper,
+        jointRanges=[h - lo for lo, h in zip(lower, upper)], restPoses=rests,
+        maxNumIterations=iterations, physicsClientId=client)
+    return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
+
+
+class BedBathingAttempt(WaypointExpert):
+    def __init__(self, env: AssistiveGymAdapter, seed: int, args: argparse.Namespace):
+        super().__init__(env, seed)
+        self.args = args
+        self.contact_angle = float(self.rng.choice([-1, 1]) * self.rng.uniform(0.3, 0.45))
+        self.start = float(self.rng.uniform(0.03, 0.10))
+        self.regulator = PressRegulator(target_force=float(self.rng.uniform(2.0, 4.0)))
+        self.phase, self.along = "above", self.start
+
+    def reset(self) -> None:
+        super().reset()
+        fork = self.env.env
+        position, orientation = self.env.tool_pose()
+        cloth = pb.getLinkState(fork.tool.body, CLOTH_LINK, physicsClientId=fork.id)[0]
+        inverse = pb.invertTransform(position, orientation)
+        self.cloth_offset = np.asarray(pb.multiplyTransforms(*inverse, cloth, (0, 0, 0, 1))[0])
+        self.start_orientation = orientation
+        self.rest = (self.clear_posture() if self.args.posture == "search"
+                     else self.env.joint_positions())
+
+    def arm_line(self, fraction: float):
+        fork = self.env.env
+        human = fork.human
+        shoulder, elbow, wrist = (np.asarray(human.get_pos_orient(link)[0]) for link in
+                                  (human.right_shoulder, human.right_elbow, human.right_wrist))
+        upper, lower = np.linalg.norm(elbow - shoulder), np.linalg.norm(wrist - elbow)
+        distance = fraction * (upper + lower)
+        if distance <= upper:
+            return (shoulder + (elbow - shoulder) * distance / upper, (elbow - shoulder) / upper,
+                    fork.upperarm_radius, upper + lower)
+        return (elbow + (wrist - elbow) * (distance - upper) / lower, (wrist - elbow) / lower,
+                fork.forearm_radius, upper + lower)
+
+    def surface_target(self, fraction: float, depth: float):
+        point, direction, radius, _ = self.arm_line(fraction)
+        along = horizontal(direction)
+        normal = np.cos(self.contact_angle) * UP + np.sin(self.contact_angle) * np.cross(UP, along)
+        orientation = (frame_from_axes(along, normal) if self.args.orientation == "surface"
+                       else self.start_orientation)
+        cloth = point + normal * (radius + CLOTH_HALF_THICKNESS - depth)
+        return cloth - rotation_matrix(orientation) @ self.cloth_offset, orientation
+
+    def clear_posture(self, tries: int = 40) -> np.ndarray:
+        fork, client = self.env.env, self.env.env.id
+        robot = fork.robot
+        start = self.env.joint_positions()
+        poses = [self.surface_target(fraction, 0.0) for fraction in (self.start, WIPE_END)]
+        obstacles = [fork.furniture.body, fork.human.body, fork.nightstand.body]
+        saved = pb.saveState(physicsClientId=client)
+        best, best_clearance = start, -np.inf
+        for attempt in range(tries):
+            rest = start if attempt == 0 else start + self.rng.uniform(-1.5, 1.5, start.shape)
+            clearance = np.inf
+            for position, orientation in poses:
+                pb.restoreState(saved, physicsClientId=client)
+                q = null_space_ik(self.env, position, orientation, rest, iterations=100)
+                for joint, angle in zip(robot.right_arm_joint_indices, q):
+                    pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
+                if np.linalg.norm(np.asarray(tool_pose_at_hand(self.env)[0]) - position) > 0.01:
+                    clearance = -np.inf
+                    break
+                for body in obstacles:
+                    points = pb.getClosestPoints(robot.body, body, 0.05, physicsClientId=client)
+                    clearance = min([clearance] + [p[8] for p in points
+                                                   if p[3] >= FIRST_CHECKED_LINK])
+            if clearance > best_clearance:
+                best, best_clearance = rest, clearance
+            if clearance >= 0.05:
+                break
+        pb.restoreState(saved, physicsClientId=client)
+        pb.removeState(saved, physicsClientId=client)
+        return best
+
+    def plan(self) -> Waypoint:
+        force = self.env.signals.contacts(self.env.env)["tool"]
+        if self.phase in ("above", "descend"):
+            depth, speed, tolerance = ((-0.07, 0.01, 0.01) if self.phase == "above"
+                                       else (0.005, 0.006, 0.003))
+            waypoint = Waypoint(*self.surface_target(self.along, depth), speed=speed,
+                                tolerance=tolerance)
+            if self.reached(waypoint) or (self.phase == "descend" and force > 0.5):
+                self.phase = "descend" if self.phase == "above" else "wipe"
+            return waypoint
+        depth = self.regulator.update(force)
+        step = self.args.wipe_speed / self.arm_line(self.along)[3]
+        if self.phase == "wipe":
+            self.along = min(self.along + step, WIPE_END)
+            if self.along >= WIPE_END:
+                self.phase, self.contact_angle = "wipe_back", -self.contact_angle
+        else:
+            self.along = max(self.along - step, self.start)
+        return Waypoint(*self.surface_target(self.along, depth), speed=0.02, tolerance=0.002)
+
+    def act(self, observation=None) -> np.ndarray:
+        self._advance(self.plan())
+        q = self.env.joint_positions()
+        target = null_space_ik(self.env, self.commanded_position, self.commanded_orientation,
+                               self.rest)
+        action = (target - q) / self.args.gain + self.rng.normal(0.0, self.action_noise, q.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--assistive-gym", required=True, help="a checkout of the fork")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--posture", choices=("plain", "search"), default="search")
+    parser.add_argument("--orientation", choices=("start", "surface"), default="start")
+    parser.add_argument("--gain", type=float, default=0.25)
+    parser.add_argument("--wipe-speed", type=float, default=0.004, help="m per step")
+    args = parser.parse_args()
+    env = AssistiveGymAdapter("bed_bathing", fork_path=args.assistive_gym, compat=True)
+    for seed in args.seeds:
+        observation, _ = env.reset(seed=seed)
+        fork = env.env
+        if seed == args.seeds[0]:
+            base = pb.getBasePositionAndOrientation(fork.robot.body, physicsClientId=fork.id)[0]
+            top = pb.getAABB(fork.nightstand.body, -1, physicsClientId=fork.id)[1][2]
+            print(f"robot base z {base[2]:.2f} m, nightstand top z {top:.2f} m")
+        expert = BedBathingAttempt(env, expert_seed(seed), args)
+        expert.reset()
+        lags, untooled = [], 0
+        for step in range(env.max_steps):
+            observation, _, terminated, truncated, info = env.step(expert.act(observation))
+            if expert.phase.startswith("wipe"):
+                lags.append(np.linalg.norm(env.tool_pose()[0] - expert.commanded_position))
+            untooled += info["force_on_human"] > 0 and info["tool_force"] == 0
+            if terminated or truncated:
+                break
+        needed = int(np.ceil(fork.total_target_count * fork.config("task_success_threshold")))
+        print(f"seed {seed}: targets {fork.task_success} of {needed} needed, success "
+              f"{info['success']}, steps {step + 1}, wiping from step "
+              f"{step + 1 - len(lags) if lags else '-'}, tool-to-command "
+              f"{np.mean(lags) if lags else float('nan'):.3f} m, "
+              f"steps with force on the person and none from the tool {untooled}")
+
+
+if __name__ == "__main__":
+    main()
