@@ -2,7 +2,8 @@
 succeed, so `policystop.experts.assistive` has none for the task; docs/assistive-gym.md).
 
     python scripts/assistive_bed_bathing_attempt.py --assistive-gym PATH --seeds 0 1 2 \
-        [--posture plain|search] [--orientation start|surface] [--gain G] [--wipe-speed M]
+        [--posture plain|search] [--orientation start|surface] [--tilt RAD] [--side -1|1]
+        [--zigzag AMPLITUDE PERIOD] [--gain G] [--wipe-speed M]
 
 It lays the wiper's cloth (the link whose contacts the fork counts) on the right upper arm near
 the shoulder and wipes to the wrist and back on the other side of the top, regulating the tool's
@@ -10,10 +11,12 @@ force on the person. `--posture search` gives the IK a null-space posture found 
 restarts whose solutions at both ends of the arm keep the robot's links from the elbow on clear of
 the bed, the nightstand and the person (checked by resetting the joints, then undone);
 `--orientation surface` turns the cloth's face to the arm's surface instead of keeping its start
-orientation; `--gain` divides the joint error by G instead of the demonstrators' 0.25. Prints the
-geometry of the robot's mount, then per seed the targets counted against those a success needs,
-the tool's mean distance from its command while wiping, and the steps on which the person felt a
-force with none from the tool. Runs in the compatibility mode.
+orientation, `--tilt` turns the start orientation about the arm's direction (lifting the hand off
+the person), `--side` fixes the first stroke's side of the arm's top, `--zigzag` sweeps the
+contact round the arm while wiping; `--gain` divides the joint error by G instead of the
+demonstrators' 0.25. Prints the geometry of the robot's mount, then per seed the targets counted
+against those a success needs, the tool's mean distance from its command while wiping, and the
+steps on which the person felt a force with none from the tool. Runs in the compatibility mode.
 """
 
 from __future__ import annotations
@@ -73,9 +76,12 @@ class BedBathingAttempt(WaypointExpert):
         super().__init__(env, seed)
         self.args = args
         self.contact_angle = float(self.rng.choice([-1, 1]) * self.rng.uniform(0.3, 0.45))
+        if args.side:
+            self.contact_angle = args.side * abs(self.contact_angle)
         self.start = float(self.rng.uniform(0.03, 0.10))
         self.regulator = PressRegulator(target_force=float(self.rng.uniform(2.0, 4.0)))
         self.phase, self.along = "above", self.start
+        self.wiped = 0
 
     def reset(self) -> None:
         super().reset()
@@ -104,9 +110,14 @@ class BedBathingAttempt(WaypointExpert):
     def surface_target(self, fraction: float, depth: float):
         point, direction, radius, _ = self.arm_line(fraction)
         along = horizontal(direction)
-        normal = np.cos(self.contact_angle) * UP + np.sin(self.contact_angle) * np.cross(UP, along)
+        normal = (np.cos(self.contact_angle) * UP
+                  + np.sin(self.contact_angle) * np.cross(UP, along))
         orientation = (frame_from_axes(along, normal) if self.args.orientation == "surface"
                        else self.start_orientation)
+        if self.args.tilt:  # the tool turned about the arm's direction
+            turn = pb.getQuaternionFromAxisAngle(along, self.args.tilt)
+            orientation = np.asarray(pb.multiplyTransforms((0, 0, 0), turn, (0, 0, 0),
+                                                           orientation)[1])
         cloth = point + normal * (radius + CLOTH_HALF_THICKNESS - depth)
         return cloth - rotation_matrix(orientation) @ self.cloth_offset, orientation
 
@@ -152,6 +163,10 @@ class BedBathingAttempt(WaypointExpert):
                 self.phase = "descend" if self.phase == "above" else "wipe"
             return waypoint
         depth = self.regulator.update(force)
+        if self.args.zigzag:  # the cloth swept round the arm while it advances
+            amplitude, period = self.args.zigzag
+            self.wiped += 1
+            self.contact_angle = amplitude * np.sin(2 * np.pi * self.wiped / period)
         step = self.args.wipe_speed / self.arm_line(self.along)[3]
         if self.phase == "wipe":
             self.along = min(self.along + step, WIPE_END)
@@ -177,6 +192,13 @@ def main() -> None:
     parser.add_argument("--posture", choices=("plain", "search"), default="search")
     parser.add_argument("--orientation", choices=("start", "surface"), default="start")
     parser.add_argument("--gain", type=float, default=0.25)
+    parser.add_argument("--tilt", type=float, default=0.0,
+                        help="rad: the start orientation turned about the arm's direction")
+    parser.add_argument("--side", type=int, choices=(-1, 0, 1), default=0,
+                        help="the first stroke's side of the top (0: drawn by the seed)")
+    parser.add_argument("--zigzag", type=float, nargs=2, default=None,
+                        metavar=("AMPLITUDE", "PERIOD"),
+                        help="sweep the contact round the arm (rad, steps) while wiping")
     parser.add_argument("--wipe-speed", type=float, default=0.004, help="m per step")
     args = parser.parse_args()
     env = AssistiveGymAdapter("bed_bathing", fork_path=args.assistive_gym, compat=True)
