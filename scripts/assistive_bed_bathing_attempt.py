@@ -2,8 +2,8 @@
 succeed, so `policystop.experts.assistive` has none for the task; docs/assistive-gym.md).
 
     python scripts/assistive_bed_bathing_attempt.py --assistive-gym PATH --seeds 0 1 2 \
-        [--posture plain|search] [--orientation start|surface] [--tilt RAD] [--side -1|1]
-        [--zigzag AMPLITUDE PERIOD] [--gain G] [--wipe-speed M]
+        [--posture plain|search] [--orientation start|surface] [--tilt RAD] [--return-tilt RAD]
+        [--side -1|1] [--zigzag AMPLITUDE PERIOD] [--gain G] [--wipe-speed M]
 
 It lays the wiper's cloth (the link whose contacts the fork counts) on the right upper arm near
 the shoulder and wipes to the wrist and back on the other side of the top, regulating the tool's
@@ -12,9 +12,9 @@ restarts whose solutions at both ends of the arm keep the robot's links from the
 the bed, the nightstand and the person (checked by resetting the joints, then undone);
 `--orientation surface` turns the cloth's face to the arm's surface instead of keeping its start
 orientation, `--tilt` turns the start orientation about the arm's direction (lifting the hand off
-the person), `--side` fixes the first stroke's side of the arm's top, `--zigzag` sweeps the
-contact round the arm while wiping; `--gain` divides the joint error by G instead of the
-demonstrators' 0.25. Prints the geometry of the robot's mount, then per seed the targets counted
+the person), `--return-tilt` turns the return stroke differently, `--side` fixes the first
+stroke's side of the arm's top, `--zigzag` sweeps the contact round the arm while wiping;
+`--gain` divides the joint error by G instead of the demonstrators' 0.25. Prints the geometry of the robot's mount, then per seed the targets counted
 against those a success needs, the tool's mean distance from its command while wiping, and the
 steps on which the person felt a force with none from the tool. Runs in the compatibility mode.
 """
@@ -114,8 +114,11 @@ class BedBathingAttempt(WaypointExpert):
                   + np.sin(self.contact_angle) * np.cross(UP, along))
         orientation = (frame_from_axes(along, normal) if self.args.orientation == "surface"
                        else self.start_orientation)
-        if self.args.tilt:  # the tool turned about the arm's direction
-            turn = pb.getQuaternionFromAxisAngle(along, self.args.tilt)
+        tilt = self.args.tilt
+        if self.phase == "wipe_back" and self.args.return_tilt is not None:
+            tilt = self.args.return_tilt
+        if tilt:  # the tool turned about the arm's direction
+            turn = pb.getQuaternionFromAxisAngle(along, tilt)
             orientation = np.asarray(pb.multiplyTransforms((0, 0, 0), turn, (0, 0, 0),
                                                            orientation)[1])
         cloth = point + normal * (radius + CLOTH_HALF_THICKNESS - depth)
@@ -194,6 +197,8 @@ def main() -> None:
     parser.add_argument("--gain", type=float, default=0.25)
     parser.add_argument("--tilt", type=float, default=0.0,
                         help="rad: the start orientation turned about the arm's direction")
+    parser.add_argument("--return-tilt", type=float, default=None,
+                        help="rad: the return stroke's turn (default --tilt's): which row it wipes")
     parser.add_argument("--side", type=int, choices=(-1, 0, 1), default=0,
                         help="the first stroke's side of the top (0: drawn by the seed)")
     parser.add_argument("--zigzag", type=float, nargs=2, default=None,
