@@ -14,9 +14,10 @@ the bed, the nightstand and the person (checked by resetting the joints, then un
 orientation, `--tilt` turns the start orientation about the arm's direction (lifting the hand off
 the person), `--return-tilt` turns the return stroke differently, `--side` fixes the first
 stroke's side of the arm's top, `--zigzag` sweeps the contact round the arm while wiping;
-`--gain` divides the joint error by G instead of the demonstrators' 0.25. Prints the geometry of the robot's mount, then per seed the targets counted
-against those a success needs, the tool's mean distance from its command while wiping, and the
-steps on which the person felt a force with none from the tool. Runs in the compatibility mode.
+`--gain` divides the joint error by G instead of the demonstrators' `ACTION_SCALE`. Prints
+the geometry of the robot's mount, then per seed the targets counted against those a success
+needs, the tool's mean distance from its command while wiping, and the steps on which the
+person felt a force with none from the tool. Runs in the compatibility mode.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import pybullet as pb
 
 from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.geometry import frame_from_axes, horizontal, rotation_matrix
+from policystop.envs.robot import ACTION_SCALE
 from policystop.experts.base import Waypoint, WaypointExpert
 from policystop.experts.contact import PressRegulator
 from policystop.experts.runner import expert_seed
@@ -194,7 +196,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--posture", choices=("plain", "search"), default="search")
     parser.add_argument("--orientation", choices=("start", "surface"), default="start")
-    parser.add_argument("--gain", type=float, default=0.25)
+    parser.add_argument("--gain", type=float, default=ACTION_SCALE)
     parser.add_argument("--tilt", type=float, default=0.0,
                         help="rad: the start orientation turned about the arm's direction")
     parser.add_argument("--return-tilt", type=float, default=None,
