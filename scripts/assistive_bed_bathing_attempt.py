@@ -2,22 +2,28 @@
 succeed, so `policystop.experts.assistive` has none for the task; docs/assistive-gym.md).
 
     python scripts/assistive_bed_bathing_attempt.py --assistive-gym PATH --seeds 0 1 2 \
-        [--posture plain|search] [--orientation start|surface] [--tilt RAD] [--return-tilt RAD]
+        [--posture plain|search] [--orientation start|surface] [--tilts RAD [RAD ...]]
         [--side -1|1] [--zigzag AMPLITUDE PERIOD] [--gain G] [--wipe-speed M]
+        [--approach-speed M] [--lift M]
+    python scripts/assistive_bed_bathing_attempt.py --assistive-gym PATH --seeds 0 --side -1 \
+        --reach RAD [RAD ...]
 
 It lays the wiper's cloth (the link whose contacts the fork counts) on the right upper arm near
-the shoulder and wipes to the wrist and back on the other side of the top, regulating the tool's
-force on the person. `--posture search` gives the IK a null-space posture found by random
-restarts whose solutions at both ends of the arm keep the robot's links from the elbow on clear of
-the bed, the nightstand and the person (checked by resetting the joints, then undone);
-`--orientation surface` turns the cloth's face to the arm's surface instead of keeping its start
-orientation, `--tilt` turns the start orientation about the arm's direction (lifting the hand off
-the person), `--return-tilt` turns the return stroke differently, `--side` fixes the first
-stroke's side of the arm's top, `--zigzag` sweeps the contact round the arm while wiping;
-`--gain` divides the joint error by G instead of the demonstrators' `ACTION_SCALE`. Prints
-the geometry of the robot's mount, then per seed the targets counted against those a success
-needs, the tool's mean distance from its command while wiping, and the steps on which the
-person felt a force with none from the tool. Runs in the compatibility mode.
+the shoulder and wipes to the wrist, back, and on for as many strokes as `--tilts` names, each on
+the other side of the top, regulating the tool's force on the person. `--posture search` gives the
+IK a null-space posture found by random restarts whose solutions at both ends of the arm keep the
+robot's links from the elbow on clear of the bed, the nightstand and the person (checked by
+resetting the joints, then undone); `--orientation surface` turns the cloth's face to the arm's
+surface instead of keeping its start orientation; `--tilts` turns the start orientation about the
+arm's direction (lifting the hand off the person), one turn per stroke, which picks the row of
+targets it wipes; `--side` fixes the first stroke's side of the arm's top; `--zigzag` sweeps the
+contact round the arm while wiping; `--lift` lifts the cloth off the arm to turn it between
+strokes; `--gain` divides the joint error by G instead of the demonstrators' `ACTION_SCALE`.
+Prints the geometry of the robot's mount, then per seed the targets counted against those a
+success needs (and per row round the upper arm and forearm), the tool's mean distance from its
+command while wiping, and the steps on which the person felt a force with none from the tool.
+`--reach` prints instead how near the IK brings the cloth to its pose on the arm at each turn.
+Runs in the compatibility mode.
 """
 
 from __future__ import annotations
@@ -83,6 +89,7 @@ class BedBathingAttempt(WaypointExpert):
         self.start = float(self.rng.uniform(0.03, 0.10))
         self.regulator = PressRegulator(target_force=float(self.rng.uniform(2.0, 4.0)))
         self.phase, self.along = "above", self.start
+        self.stroke = 0  # strokes run to the wrist and back in turn, the last one held at its end
         self.wiped = 0
 
     def reset(self) -> None:
@@ -116,9 +123,7 @@ class BedBathingAttempt(WaypointExpert):
                   + np.sin(self.contact_angle) * np.cross(UP, along))
         orientation = (frame_from_axes(along, normal) if self.args.orientation == "surface"
                        else self.start_orientation)
-        tilt = self.args.tilt
-        if self.phase == "wipe_back" and self.args.return_tilt is not None:
-            tilt = self.args.return_tilt
+        tilt = self.args.tilts[self.stroke]
         if tilt:  # the tool turned about the arm's direction
             turn = pb.getQuaternionFromAxisAngle(along, tilt)
             orientation = np.asarray(pb.multiplyTransforms((0, 0, 0), turn, (0, 0, 0),
@@ -160,7 +165,9 @@ class BedBathingAttempt(WaypointExpert):
     def plan(self) -> Waypoint:
         force = self.env.signals.contacts(self.env.env)["tool"]
         if self.phase in ("above", "descend"):
-            depth, speed, tolerance = ((-0.07, 0.01, 0.01) if self.phase == "above"
+            above = -0.07 if self.stroke == 0 else -self.args.lift
+            depth, speed, tolerance = ((above, self.args.approach_speed, 0.01)
+                                       if self.phase == "above"
                                        else (0.005, 0.006, 0.003))
             waypoint = Waypoint(*self.surface_target(self.along, depth), speed=speed,
                                 tolerance=tolerance)
@@ -173,12 +180,14 @@ class BedBathingAttempt(WaypointExpert):
             self.wiped += 1
             self.contact_angle = amplitude * np.sin(2 * np.pi * self.wiped / period)
         step = self.args.wipe_speed / self.arm_line(self.along)[3]
-        if self.phase == "wipe":
-            self.along = min(self.along + step, WIPE_END)
-            if self.along >= WIPE_END:
-                self.phase, self.contact_angle = "wipe_back", -self.contact_angle
-        else:
-            self.along = max(self.along - step, self.start)
+        forward = self.stroke % 2 == 0
+        self.along = (min(self.along + step, WIPE_END) if forward
+                      else max(self.along - step, self.start))
+        if self.along in (WIPE_END, self.start) and self.stroke + 1 < len(self.args.tilts):
+            self.stroke += 1
+            self.contact_angle = -self.contact_angle
+            if self.args.lift:  # turned in the air, not against the arm's friction
+                self.phase = "above"
         return Waypoint(*self.surface_target(self.along, depth), speed=0.02, tolerance=0.002)
 
     def act(self, observation=None) -> np.ndarray:
@@ -190,6 +199,34 @@ class BedBathingAttempt(WaypointExpert):
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
+def report_reach(env: AssistiveGymAdapter, expert: BedBathingAttempt, tilts) -> None:
+    """For each turn, how far the IK's solution (joints reset to it, from the posture searched for
+    that turn) leaves the cloth from its pose on the arm's surface near the shoulder, at the middle
+    and near the wrist, and which robot links then overlap the bed, nightstand or person."""
+    fork = env.env
+    robot, client = fork.robot, fork.id
+    obstacles = [fork.furniture.body, fork.human.body, fork.nightstand.body]
+    saved = pb.saveState(physicsClientId=client)
+    for tilt in tilts:
+        expert.args.tilts = [tilt]
+        rest = expert.clear_posture()
+        for fraction in (0.1, 0.5, 0.9):
+            position, orientation = expert.surface_target(fraction, 0.0)
+            pb.restoreState(saved, physicsClientId=client)
+            q = null_space_ik(env, position, orientation, rest, iterations=100)
+            for joint, angle in zip(robot.right_arm_joint_indices, q):
+                pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
+            reached = np.asarray(tool_pose_at_hand(env)[0])
+            overlapping = sorted({p[3] for body in obstacles for p in
+                                  pb.getClosestPoints(robot.body, body, 0.0,
+                                                      physicsClientId=client)})
+            print(f"turn {tilt:+.1f} rad, {fraction:.0%} of the way to the wrist: the cloth "
+                  f"{np.linalg.norm(reached - position) * 100:.1f} cm from its pose, robot links "
+                  f"overlapping {overlapping or 'none'}")
+    pb.restoreState(saved, physicsClientId=client)
+    pb.removeState(saved, physicsClientId=client)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--assistive-gym", required=True, help="a checkout of the fork")
@@ -197,18 +234,31 @@ def main() -> None:
     parser.add_argument("--posture", choices=("plain", "search"), default="search")
     parser.add_argument("--orientation", choices=("start", "surface"), default="start")
     parser.add_argument("--gain", type=float, default=ACTION_SCALE)
-    parser.add_argument("--tilt", type=float, default=0.0,
-                        help="rad: the start orientation turned about the arm's direction")
-    parser.add_argument("--return-tilt", type=float, default=None,
-                        help="rad: the return stroke's turn (default --tilt's): which row it wipes")
+    parser.add_argument("--tilts", type=float, nargs="+", default=[0.0, 0.0],
+                        help="rad, one per stroke: the start orientation turned about the arm's "
+                             "direction, which row the stroke wipes")
     parser.add_argument("--side", type=int, choices=(-1, 0, 1), default=0,
                         help="the first stroke's side of the top (0: drawn by the seed)")
     parser.add_argument("--zigzag", type=float, nargs=2, default=None,
                         metavar=("AMPLITUDE", "PERIOD"),
                         help="sweep the contact round the arm (rad, steps) while wiping")
     parser.add_argument("--wipe-speed", type=float, default=0.004, help="m per step")
+    parser.add_argument("--lift", type=float, default=0.0,
+                        help="m: between strokes the cloth rises this far off the arm and comes "
+                             "down again turned (0: it turns on the arm)")
+    parser.add_argument("--approach-speed", type=float, default=0.01,
+                        help="m per step, to above the arm")
+    parser.add_argument("--reach", type=float, nargs="+", default=None, metavar="RAD",
+                        help="print how far the IK reaches the cloth's pose at each of these "
+                             "turns (on the first seed) instead of running the episodes")
     args = parser.parse_args()
     env = AssistiveGymAdapter("bed_bathing", fork_path=args.assistive_gym, compat=True)
+    if args.reach:
+        env.reset(seed=args.seeds[0])
+        expert = BedBathingAttempt(env, expert_seed(args.seeds[0]), args)
+        expert.reset()
+        report_reach(env, expert, args.reach)
+        return
     for seed in args.seeds:
         observation, _ = env.reset(seed=seed)
         fork = env.env
@@ -218,6 +268,8 @@ def main() -> None:
             print(f"robot base z {base[2]:.2f} m, nightstand top z {top:.2f} m")
         expert = BedBathingAttempt(env, expert_seed(seed), args)
         expert.reset()
+        targets = {segment: [tuple(t) for t in getattr(fork, f"targets_pos_on_{segment}")]
+                   for segment in ("upperarm", "forearm")}
         lags, untooled = [], 0
         for step in range(env.max_steps):
             observation, _, terminated, truncated, info = env.step(expert.act(observation))
@@ -232,6 +284,21 @@ def main() -> None:
               f"{step + 1 - len(lags) if lags else '-'}, tool-to-command "
               f"{np.mean(lags) if lags else float('nan'):.3f} m, "
               f"steps with force on the person and none from the tool {untooled}")
+        for segment, start in targets.items():
+            left = getattr(fork, f"targets_pos_on_{segment}")
+            print(f"  {segment} rows wiped: {wiped_rows(start, left)}")
+
+
+def wiped_rows(start, left) -> str:
+    """The targets wiped per row round the limb ("angle°: wiped/all", the angle in the limb's own
+    frame): the fork lays them in rows 3 cm apart round the arm, and a flat cloth wipes a row."""
+    remaining = {tuple(t) for t in left}
+    rows: dict[int, list[int]] = {}
+    for target in start:
+        row = rows.setdefault(int(round(np.degrees(np.arctan2(target[1], target[0])))), [0, 0])
+        row[0] += target not in remaining
+        row[1] += 1
+    return " ".join(f"{angle}°: {wiped}/{count}" for angle, (wiped, count) in sorted(rows.items()))
 
 
 if __name__ == "__main__":
