@@ -36,7 +36,8 @@ import pybullet as pb
 from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.geometry import frame_from_axes, horizontal, rotation_matrix
 from policystop.envs.robot import ACTION_SCALE
-from policystop.experts.base import Waypoint, WaypointExpert
+from policystop.experts.assistive import NullSpaceExpert, null_space_ik, tool_pose_at_hand
+from policystop.experts.base import Waypoint
 from policystop.experts.contact import PressRegulator
 from policystop.experts.runner import expert_seed
 
@@ -47,42 +48,11 @@ FIRST_CHECKED_LINK = 3  # from the elbow on: the Jaco's base sits inside the nig
 WIPE_END = 0.95
 
 
-def tool_pose_at_hand(env: AssistiveGymAdapter):
-    """The tool's pose that the hand's joint angles give (the tool body follows only through the
-    physics, so after a joint reset it has not moved yet)."""
-    return pb.multiplyTransforms(*env._ee_pose(), *env._tool_offset)
-
-
-def null_space_ik(env: AssistiveGymAdapter, position, orientation, rest, iterations=20):
-    robot, client = env.env.robot, env.env.id
-    ee = pb.multiplyTransforms(position, orientation, *pb.invertTransform(*env._tool_offset))
-    arm = dict(zip(robot.right_arm_joint_indices, range(len(rest))))
-    lower, upper, rests = [], [], []
-    for joint in range(pb.getNumJoints(robot.body, physicsClientId=client)):
-        if pb.getJointInfo(robot.body, joint, physicsClientId=client)[2] == pb.JOINT_FIXED:
-            continue
-        angle = pb.getJointState(robot.body, joint, physicsClientId=client)[0]
-        if joint in arm:  # the arm: its limits (continuous joints +-2 pi) and the posture
-            i = arm[joint]
-            lo, hi = robot.right_arm_lower_limits[i], robot.right_arm_upper_limits[i]
-            lower.append(lo if np.isfinite(lo) else -2 * np.pi)
-            upper.append(hi if np.isfinite(hi) else 2 * np.pi)
-            rests.append(float(rest[i]))
-        else:  # the gripper stays where it is
-            lower.append(angle - 1e-3)
-            upper.append(angle + 1e-3)
-            rests.append(angle)
-    solution = pb.calculateInverseKinematics(
-        robot.body, robot.right_end_effector, ee[0], ee[1], lowerLimits=lower, upperLimits=upper,
-        jointRanges=[h - lo for lo, h in zip(lower, upper)], restPoses=rests,
-        maxNumIterations=iterations, physicsClientId=client)
-    return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
-
-
-class BedBathingAttempt(WaypointExpert):
+class BedBathingAttempt(NullSpaceExpert):
     def __init__(self, env: AssistiveGymAdapter, seed: int, args: argparse.Namespace):
         super().__init__(env, seed)
         self.args = args
+        self.gain = args.gain
         self.contact_angle = float(self.rng.choice([-1, 1]) * self.rng.uniform(0.3, 0.45))
         if args.side:
             self.contact_angle = args.side * abs(self.contact_angle)
@@ -189,14 +159,6 @@ class BedBathingAttempt(WaypointExpert):
             if self.args.lift:  # turned in the air, not against the arm's friction
                 self.phase = "above"
         return Waypoint(*self.surface_target(self.along, depth), speed=0.02, tolerance=0.002)
-
-    def act(self, observation=None) -> np.ndarray:
-        self._advance(self.plan())
-        q = self.env.joint_positions()
-        target = null_space_ik(self.env, self.commanded_position, self.commanded_orientation,
-                               self.rest)
-        action = (target - q) / self.args.gain + self.rng.normal(0.0, self.action_noise, q.shape)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
 def report_reach(env: AssistiveGymAdapter, expert: BedBathingAttempt, tilts) -> None:

@@ -280,6 +280,52 @@ def test_the_adapter_ends_at_the_first_success_when_asked():
     assert terminated and not truncated and info["success"]
 
 
+def test_the_scratch_itch_demonstrator_touches_then_taps_either_side_of_the_itch():
+    from policystop.envs.geometry import rotation_matrix
+    from policystop.experts import make_expert
+
+    adapter = AssistiveGymAdapter("scratch_itch", make=fork_maker(FAKE, compat=True))
+    observation, _ = adapter.reset(seed=0)
+    expert = make_expert(adapter, 0)
+    expert.reset()
+    plan, taps, touched = expert.plan, [], None
+
+    def recording_plan():
+        waypoint = plan()
+        if expert.phase == "tap" and expert.taps:
+            taps.append((expert.taps, waypoint.position))
+        return waypoint
+
+    expert.plan = recording_plan
+    for step in range(200):
+        phase = expert.phase
+        action = expert.act(observation)
+        assert action.dtype == np.float32 and action.shape == (7,)
+        assert np.all(np.abs(action) <= 1.0)
+        if phase == "descend" and expert.phase == "tap":
+            touched = adapter.signals.contacts(adapter.env)["tool"]
+        observation, *_ = adapter.step(action)
+        if len(taps) >= 4 * expert.tap_steps:
+            break
+    assert touched is not None and touched > expert.touch_force
+    assert len(taps) == 4 * expert.tap_steps
+    target, axis, normal = expert.itch()  # the fake's person holds still
+    assert abs(axis @ normal) < 1e-9 and np.isclose(np.linalg.norm(normal), 1.0)
+    offset = rotation_matrix(expert.orientation) @ expert.tip_offset
+    count = np.array([n for n, _ in taps])
+    along = np.array([(position + offset - target) @ axis for _, position in taps])
+    out = np.array([(position + offset - target) @ normal for _, position in taps])
+    # the tap points alternate between the two sides of the itch along the limb, switching
+    # every `tap_steps`, the first step on each new side lifted off the limb
+    np.testing.assert_allclose(np.abs(along), expert.reach_out, atol=1e-9)
+    new_side = count % expert.tap_steps == 0
+    switched = np.sign(along[1:]) != np.sign(along[:-1])
+    np.testing.assert_array_equal(switched, new_side[1:])
+    assert switched.sum() >= 3
+    np.testing.assert_allclose(out[new_side], expert.lift, atol=1e-9)
+    assert np.all(out[~new_side] < expert.lift)
+
+
 # ------------------------------------------------------------------ the CLI, end to end
 def test_collect_on_the_fork_through_the_cli(tmp_path):
     out = tmp_path / "demos.zarr"

@@ -7,6 +7,16 @@ as our own demonstrators read our envs', and acts only through the 7 joint delta
 Feeding: hold the spoon's starting orientation (level, as the fork places it), bring the food's
 centre to a point in front of the mouth along the face's normal, then creep it into the mouth
 until the fork counts 6 of its 8 particles eaten (within 3 cm of the mouth).
+
+Scratch Itch: the fork counts a scratch on each step whose tool contact within 2.5 cm of the itch
+lies more than 1 cm from the last one counted, and needs 25. The person's arm is compliant and
+the scratcher's tip grips it, so sliding the tip drags the arm along and the contact never moves
+on the skin; the demonstrator taps instead: it brings the tip above the itch along the limb's
+normal, lowers it until it touches, then taps, commanding the tip 3 cm to either side of the itch
+along the limb in turn, lifting it 2 cm between them and pressing with about 1 N at each. It keeps the scratcher's
+starting orientation, so itches on the side of the arm that faces away from the robot are out of
+its reach (docs/assistive-gym.md). The IK is pulled to a posture found by random restarts that
+reaches the itch clear of the wheelchair and the person.
 """
 
 from __future__ import annotations
@@ -15,7 +25,10 @@ import numpy as np
 import pybullet as pb
 
 from policystop.envs.assistive_gym import AssistiveGymAdapter
+from policystop.envs.geometry import rotation_matrix
+from policystop.envs.robot import ACTION_SCALE
 from policystop.experts.base import Waypoint, WaypointExpert
+from policystop.experts.contact import PressRegulator
 
 FACE_NORMAL_IN_HEAD = np.array([0.0, -1.0, 0.0])  # the fork's mouth offset is along the head's -y
 
@@ -60,4 +73,146 @@ class AssistiveFeedingExpert(WaypointExpert):
                         tolerance=0.002)
 
 
-ASSISTIVE_EXPERTS = {"feeding": AssistiveFeedingExpert}
+def tool_pose_at_hand(env: AssistiveGymAdapter):
+    """The tool's pose that the hand's joint angles give (the tool body follows only through the
+    physics, so after a joint reset it has not moved yet)."""
+    return pb.multiplyTransforms(*env._ee_pose(), *env._tool_offset)
+
+
+def null_space_ik(env: AssistiveGymAdapter, position, orientation, rest, iterations=20):
+    """Arm joint angles that put the tool at the given pose, the IK's null space pulled to the arm
+    posture `rest` (the gripper's joints held where they are)."""
+    robot, client = env.env.robot, env.env.id
+    ee = pb.multiplyTransforms(position, orientation, *pb.invertTransform(*env._tool_offset))
+    arm = dict(zip(robot.right_arm_joint_indices, range(len(rest))))
+    lower, upper, rests = [], [], []
+    for joint in range(pb.getNumJoints(robot.body, physicsClientId=client)):
+        if pb.getJointInfo(robot.body, joint, physicsClientId=client)[2] == pb.JOINT_FIXED:
+            continue
+        angle = pb.getJointState(robot.body, joint, physicsClientId=client)[0]
+        if joint in arm:  # the arm: its limits (continuous joints +-2 pi) and the posture
+            i = arm[joint]
+            lo, hi = robot.right_arm_lower_limits[i], robot.right_arm_upper_limits[i]
+            lower.append(lo if np.isfinite(lo) else -2 * np.pi)
+            upper.append(hi if np.isfinite(hi) else 2 * np.pi)
+            rests.append(float(rest[i]))
+        else:
+            lower.append(angle - 1e-3)
+            upper.append(angle + 1e-3)
+            rests.append(angle)
+    solution = pb.calculateInverseKinematics(
+        robot.body, robot.right_end_effector, ee[0], ee[1], lowerLimits=lower, upperLimits=upper,
+        jointRanges=[h - lo for lo, h in zip(lower, upper)], restPoses=rests,
+        maxNumIterations=iterations, physicsClientId=client)
+    return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
+
+
+class NullSpaceExpert(WaypointExpert):
+    """A waypoint expert whose IK is pulled to a posture of its own (`rest`, set at reset), for
+    the fork's tasks where pybullet's plain IK swings the Jaco's elbow into the furniture."""
+
+    gain = ACTION_SCALE  # the joint error that commands a full action
+
+    def act(self, observation=None) -> np.ndarray:
+        self._advance(self.plan())
+        q = self.env.joint_positions()
+        target = null_space_ik(self.env, self.commanded_position, self.commanded_orientation,
+                               self.rest)
+        action = (target - q) / self.gain + self.rng.normal(0.0, self.action_noise, q.shape)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+class AssistiveScratchItchExpert(NullSpaceExpert):
+    tip_link = 1  # the scratcher's tip, one of the two links whose contacts the fork counts
+    touch_force = 0.3  # N on the tool: the descent has touched
+    lift = 0.02  # m the tip rises between taps
+    tap_steps = 6  # steps per tap: one lifted, the rest pressed
+
+    def __init__(self, env: AssistiveGymAdapter, seed: int):
+        super().__init__(env, seed)
+        self.standoff = float(self.rng.uniform(0.04, 0.06))  # m above the itch
+        self.reach_out = float(self.rng.uniform(0.027, 0.033))  # m to either side of the itch
+        self.regulator = PressRegulator(target_force=float(self.rng.uniform(0.8, 1.5)),
+                                        depth_range=(-0.01, 0.05))
+        self.phase, self.taps = "approach", 0
+
+    def reset(self) -> None:
+        super().reset()
+        fork = self.env.env
+        position, orientation = self.env.tool_pose()
+        tip = pb.getLinkState(fork.tool.body, self.tip_link, physicsClientId=fork.id)[0]
+        inverse = pb.invertTransform(position, orientation)
+        self.tip_offset = np.asarray(pb.multiplyTransforms(*inverse, tip, (0, 0, 0, 1))[0])
+        self.orientation = orientation
+        self.phase, self.taps = "approach", 0
+        self.rest = self.reaching_posture()
+
+    def itch(self):
+        """The itch, the limb's axis and its outward normal there, now: the person's arm yields
+        to the tool, and the fork's target moves with it."""
+        fork = self.env.env
+        limb_position, limb_orientation = fork.human.get_pos_orient(fork.limb)
+        axis = rotation_matrix(limb_orientation)[:, 2]  # the fork's limb capsules lie along z
+        target = np.asarray(fork.target_pos, np.float64)
+        radial = target - np.asarray(limb_position)
+        radial -= axis * (radial @ axis)
+        return target, axis, radial / np.linalg.norm(radial)
+
+    def tool_for_tip_at(self, point: np.ndarray) -> np.ndarray:
+        return point - rotation_matrix(self.orientation) @ self.tip_offset
+
+    def reaching_posture(self, tries: int = 40) -> np.ndarray:
+        """A null-space posture whose IK solution puts the tip on the itch, farthest from the
+        wheelchair and the person among those that reach it (joints reset to try, then undone)."""
+        fork, client = self.env.env, self.env.env.id
+        robot = fork.robot
+        start = self.env.joint_positions()
+        pose = self.tool_for_tip_at(self.itch()[0])
+        saved = pb.saveState(physicsClientId=client)
+        best, best_cost = start, np.inf
+        for attempt in range(tries):
+            rest = start if attempt == 0 else start + self.rng.uniform(-1.5, 1.5, start.shape)
+            pb.restoreState(saved, physicsClientId=client)
+            q = null_space_ik(self.env, pose, self.orientation, rest, iterations=100)
+            for joint, angle in zip(robot.right_arm_joint_indices, q):
+                pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
+            miss = np.linalg.norm(np.asarray(tool_pose_at_hand(self.env)[0]) - pose)
+            gaps = [point[8] for body in (fork.furniture.body, fork.human.body)
+                    for point in pb.getClosestPoints(robot.body, body, 0.05,
+                                                     physicsClientId=client)]
+            cost = 10 * miss - min(gaps + [0.05])  # a cm of miss outweighs 1 mm of clearance
+            if cost < best_cost:
+                best, best_cost = rest, cost
+        pb.restoreState(saved, physicsClientId=client)
+        pb.removeState(saved, physicsClientId=client)
+        return best
+
+    def plan(self) -> Waypoint:
+        fork = self.env.env
+        target, axis, normal = self.itch()
+        if self.phase == "approach":
+            waypoint = Waypoint(self.tool_for_tip_at(target + normal * self.standoff),
+                                self.orientation, speed=0.015, tolerance=0.01)
+            if self.reached(waypoint):
+                self.phase = "descend"
+            return waypoint
+        force = self.env.signals.contacts(fork)["tool"]
+        if self.phase == "descend":
+            if force > self.touch_force:  # pressed from where the tip touched
+                self.phase = "tap"
+                tip = np.asarray(pb.getLinkState(fork.tool.body, self.tip_link,
+                                                 physicsClientId=fork.id)[0])
+                self.regulator.depth = float((target - tip) @ normal)
+            return Waypoint(self.tool_for_tip_at(target - normal * 0.04), self.orientation,
+                            speed=0.004, tolerance=0.003)
+        self.taps += 1
+        depth = self.regulator.update(force)
+        if self.taps % self.tap_steps == 0:  # lifted while it moves to the other point
+            depth = -self.lift
+        side = 1 if (self.taps // self.tap_steps) % 2 == 0 else -1
+        point = target + side * self.reach_out * axis - normal * depth
+        return Waypoint(self.tool_for_tip_at(point), self.orientation, speed=0.02,
+                        tolerance=0.002)
+
+
+ASSISTIVE_EXPERTS = {"feeding": AssistiveFeedingExpert, "scratch_itch": AssistiveScratchItchExpert}

@@ -14,6 +14,10 @@ What it reproduces, as documented from a run of the fork (docs/assistive-gym.md)
 * the info keys: `total_force_on_human`, `task_success` (an int), Feeding's
   `task_success_percent`, `verbose_obs` and `robot_links`, and the `action_*_len`/`obs_*_len`
   keys; nothing else (the fork has no tool force, spill or speed signals);
+* what the Scratch Itch demonstrator reads: the itched limb (`env.limb`, a capsule along its
+  frame's z), the itch on its surface (`env.target_pos`), the scratcher's tip (tool link 1, a
+  1 cm sphere), the furniture's body, and the fork's scratch rule (a tool contact within 2.5 cm
+  of the itch, more than 1 cm from the last one counted, under 10 N; 25 needed);
 * its use of the patched bullet3: `setGravity(..., body=)`, `createMultiBody(linkLowerLimits=,
   linkUpperLimits=)` and `createMultiBody(batchPositions=)`, and its imports of `ray` and
   `keras` at load, so that it fails on PyPI pybullet exactly where the fork does and runs with
@@ -49,6 +53,10 @@ HUMAN_BASE = (0.8, 0.0, 0.3)
 HUMAN_SHAPES = {HEAD: ((0.0, 0.0, 0.25), 0.06), RIGHT_SHOULDER: ((0.0, 0.2, 0.1), 0.05),
                 RIGHT_ELBOW: ((-0.1, 0.25, -0.05), 0.04), RIGHT_WRIST: ((-0.25, 0.25, -0.05), 0.035),
                 STOMACH: ((0.0, 0.0, -0.1), 0.12), WAIST: ((0.0, 0.0, -0.25), 0.12)}
+# The forearm's links are capsules along their frame's z, as the fork's limbs are, that z laid
+# along world y (across the robot's reach, so that a side of the limb faces the robot)
+CAPSULE_LENGTH = {RIGHT_ELBOW: 0.1, RIGHT_WRIST: 0.1}
+LIMB_FRAME = p.getQuaternionFromEuler((-np.pi / 2, 0.0, 0.0))
 
 
 class Agent:
@@ -119,8 +127,12 @@ class Human(Agent):
         link_shapes, positions, joint_types, lower, upper = [], [], [], [], []
         for link in range(N_HUMAN_LINKS):
             position, radius = HUMAN_SHAPES.get(link, ((0.0, 0.0, 0.0), None))
-            shape = (p.createCollisionShape(p.GEOM_SPHERE, radius=radius, physicsClientId=id)
-                     if radius else -1)
+            if link in CAPSULE_LENGTH:
+                shape = p.createCollisionShape(p.GEOM_CAPSULE, radius=radius,
+                                               height=CAPSULE_LENGTH[link], physicsClientId=id)
+            else:
+                shape = (p.createCollisionShape(p.GEOM_SPHERE, radius=radius, physicsClientId=id)
+                         if radius else -1)
             link_shapes.append(shape)
             positions.append(position)
             movable = link == HEAD  # the head turns, as the fork's does
@@ -131,7 +143,8 @@ class Human(Agent):
             baseMass=0, baseCollisionShapeIndex=-1, basePosition=HUMAN_BASE,
             linkMasses=[1.0] * N_HUMAN_LINKS, linkCollisionShapeIndices=link_shapes,
             linkVisualShapeIndices=[-1] * N_HUMAN_LINKS, linkPositions=positions,
-            linkOrientations=[(0, 0, 0, 1)] * N_HUMAN_LINKS,
+            linkOrientations=[LIMB_FRAME if link in CAPSULE_LENGTH else (0, 0, 0, 1)
+                              for link in range(N_HUMAN_LINKS)],
             linkInertialFramePositions=[(0, 0, 0)] * N_HUMAN_LINKS,
             linkInertialFrameOrientations=[(0, 0, 0, 1)] * N_HUMAN_LINKS,
             linkParentIndices=[0] * N_HUMAN_LINKS, linkJointTypes=joint_types,
@@ -145,19 +158,43 @@ class Human(Agent):
 
 
 class Tool(Agent):
-    def init(self, robot, id, np_random):
+    def init(self, robot, id, np_random, tip=False):
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(0.04, 0.012, 0.004),
                                        physicsClientId=id)
         hand, orientation = robot.get_pos_orient(robot.right_end_effector)
         position = p.multiplyTransforms(hand, orientation, (0, 0, 0.05), (0, 0, 0, 1))[0]
+        links = {}
+        if tip:  # the scratcher: a shaft (link 0) ending in a 1 cm sphere (link 1), as the fork's
+            shaft = p.createCollisionShape(p.GEOM_BOX, halfExtents=(0.005, 0.005, 0.04),
+                                           physicsClientId=id)
+            ball = p.createCollisionShape(p.GEOM_SPHERE, radius=0.01, physicsClientId=id)
+            links = dict(linkMasses=[0.01, 0.01], linkCollisionShapeIndices=[shaft, ball],
+                         linkVisualShapeIndices=[-1, -1],
+                         linkPositions=[(0, 0, 0.045), (0, 0, 0.05)],
+                         linkOrientations=[(0, 0, 0, 1)] * 2,
+                         linkInertialFramePositions=[(0, 0, 0)] * 2,
+                         linkInertialFrameOrientations=[(0, 0, 0, 1)] * 2,
+                         linkParentIndices=[0, 1], linkJointTypes=[p.JOINT_FIXED] * 2,
+                         linkJointAxis=[(0, 0, 1)] * 2)
         body = p.createMultiBody(baseMass=0.05, baseCollisionShapeIndex=shape,
                                  basePosition=position, baseOrientation=orientation,
-                                 physicsClientId=id)
+                                 physicsClientId=id, **links)
         super().init(body, id, np_random)
         p.createConstraint(robot.body, robot.right_end_effector, body, -1, p.JOINT_FIXED,
                            (0, 0, 0), (0, 0, 0.05), (0, 0, 0), physicsClientId=id)
         p.setCollisionFilterPair(robot.body, body, robot.right_end_effector, -1, 0,
                                  physicsClientId=id)
+
+
+class Furniture(Agent):
+    def init(self, id, np_random):
+        """The wheelchair or bed under the person: a box below the human's lowest link."""
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(0.25, 0.25, 0.05),
+                                       physicsClientId=id)
+        body = p.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
+                                 basePosition=(HUMAN_BASE[0], HUMAN_BASE[1], -0.2),
+                                 physicsClientId=id)
+        super().init(body, id, np_random)
 
 
 class AssistiveEnv(gym.Env):
@@ -167,6 +204,7 @@ class AssistiveEnv(gym.Env):
 
     def __init__(self):
         self.robot, self.human, self.tool = Robot(self.robot_arm), Human(), Tool()
+        self.furniture = Furniture()
         self.seed(1001)
         self.id = p.connect(p.DIRECT)
         self.human_limits_model = load_model("realistic_arm_limits_model.h5")
@@ -207,8 +245,9 @@ class AssistiveEnv(gym.Env):
         head_yaw = np.deg2rad(self.np_random.uniform(-30, 30))
         self.human.init(self.id, self.np_random, head_yaw)
         self.human.set_gravity(0, 0, 0)
-        self.tool.init(self.robot, self.id, self.np_random)
+        self.tool.init(self.robot, self.id, self.np_random, tip=self.task == "scratch_itch")
         self.tool.set_gravity(0, 0, 0)
+        self.furniture.init(self.id, self.np_random)
         self._reset_task()
         for _ in range(5):
             p.stepSimulation(physicsClientId=self.id)
@@ -360,12 +399,25 @@ class ScratchItchJacoEnv(AssistiveEnv):
     task = "scratch_itch"
 
     def _reset_task(self):
-        limb = [RIGHT_ELBOW, RIGHT_WRIST][self.np_random.randint(2)]  # RandomState's API
-        self.target_pos = np.asarray(self.human.get_pos_orient(limb)[0])
+        # the itch on the side of the limb that faces the robot (the fork draws it anywhere on
+        # the limb's capsule)
+        self.limb = [RIGHT_ELBOW, RIGHT_WRIST][self.np_random.randint(2)]  # RandomState's API
+        centre = np.asarray(self.human.get_pos_orient(self.limb)[0])
+        self.target_pos = centre + np.array([-HUMAN_SHAPES[self.limb][1], 0.0, 0.0])
+        self.prev_target_contact_pos = np.zeros(3)
 
     def _update_success(self):
-        if len(self.tool.get_contact_points(self.human)[-1]):
-            self.task_success += 1
+        # the fork's rule: a scratch is a tool contact within 2.5 cm of the itch, more than 1 cm
+        # from the last one counted, under 10 N
+        at_target = [(np.asarray(position), force) for link, _, _, position, force
+                     in zip(*self.tool.get_contact_points(self.human))
+                     if link in (0, 1) and np.linalg.norm(np.asarray(position) - self.target_pos)
+                     < 0.025]
+        if at_target:
+            contact, force = at_target[-1][0], sum(f for _, f in at_target)
+            if np.linalg.norm(contact - self.prev_target_contact_pos) > 0.01 and force < 10:
+                self.prev_target_contact_pos = contact
+                self.task_success += 1
         return self.task_success >= 25
 
     def _goal(self):
