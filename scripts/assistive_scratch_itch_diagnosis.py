@@ -58,9 +58,10 @@ def main() -> None:
                 touch = touched(fork, expert, step)
             if terminated or truncated:
                 break
-        print(f"seed {seed}: success {info['success']}, scratches {fork.task_success}, itch facing "
-              f"{facing:+.2f}, {LIMBS.get(fork.limb, fork.limb)}, touched {touch}, tip at least {nearest * 100:.1f} cm from the itch, steps "
-              f"{step + 1}, ended in {expert.phase}")
+        print(f"seed {seed}: success {info['success']}, scratches {fork.task_success}, itch "
+              f"facing {facing:+.2f}, {LIMBS.get(fork.limb, fork.limb)}, touched {touch}, tip at "
+              f"least {nearest * 100:.1f} cm from the itch, steps {step + 1}, ended in "
+              f"{expert.phase}")
 
 
 if __name__ == "__main__":

@@ -10,13 +10,13 @@ until the fork counts 6 of its 8 particles eaten (within 3 cm of the mouth).
 
 Scratch Itch: the fork counts a scratch on each step whose tool contact within 2.5 cm of the itch
 lies more than 1 cm from the last one counted, and needs 25. The person's arm is compliant and
-the scratcher's tip grips it, so sliding the tip drags the arm along and the contact never moves
-on the skin; the demonstrator taps instead: it brings the tip above the itch along the limb's
-normal, lowers it until it touches, then taps, commanding the tip 3 cm to either side of the itch
-along the limb in turn, lifting it 2 cm between them and pressing with about 1 N at each. It keeps the scratcher's
-starting orientation, so itches on the side of the arm that faces away from the robot are out of
-its reach (docs/assistive-gym.md). The IK is pulled to a posture found by random restarts that
-reaches the itch clear of the wheelchair and the person.
+the scratcher's tip grips it, so sliding the tip drags the arm along and the contact hardly moves
+on the skin; the demonstrator taps instead. It brings the tip above the itch along the limb's
+normal, lowers it until it touches, then commands the tip 3 cm to either side of the itch along
+the limb in turn, lifting it 2 cm on the way and pressing with about 1 N. It keeps the
+scratcher's starting orientation, so where the scratcher's body meets the person before its tip
+reaches the itch it fails (most of its failures, docs/assistive-gym.md). The IK is pulled to a
+posture, found by random restarts, that reaches the itch clear of the wheelchair and the person.
 """
 
 from __future__ import annotations
