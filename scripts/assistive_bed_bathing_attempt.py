@@ -36,7 +36,7 @@ import pybullet as pb
 from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.geometry import frame_from_axes, horizontal, rotation_matrix
 from policystop.envs.robot import ACTION_SCALE
-from policystop.experts.assistive import NullSpaceExpert, null_space_ik, tool_pose_at_hand
+from policystop.experts.assistive import NullSpaceExpert
 from policystop.experts.base import Waypoint
 from policystop.experts.contact import PressRegulator
 from policystop.experts.runner import expert_seed
@@ -114,10 +114,10 @@ class BedBathingAttempt(NullSpaceExpert):
             clearance = np.inf
             for position, orientation in poses:
                 pb.restoreState(saved, physicsClientId=client)
-                q = null_space_ik(self.env, position, orientation, rest, iterations=100)
+                q = self.env.solve_ik(position, orientation, iterations=100, rest=rest)
                 for joint, angle in zip(robot.right_arm_joint_indices, q):
                     pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
-                if np.linalg.norm(np.asarray(tool_pose_at_hand(self.env)[0]) - position) > 0.01:
+                if np.linalg.norm(np.asarray(self.env.tool_pose_at_hand()[0]) - position) > 0.01:
                     clearance = -np.inf
                     break
                 for body in obstacles:
@@ -175,10 +175,10 @@ def report_reach(env: AssistiveGymAdapter, expert: BedBathingAttempt, tilts) -> 
         for fraction in (0.1, 0.5, 0.9):
             position, orientation = expert.surface_target(fraction, 0.0)
             pb.restoreState(saved, physicsClientId=client)
-            q = null_space_ik(env, position, orientation, rest, iterations=100)
+            q = env.solve_ik(position, orientation, iterations=100, rest=rest)
             for joint, angle in zip(robot.right_arm_joint_indices, q):
                 pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
-            reached = np.asarray(tool_pose_at_hand(env)[0])
+            reached = np.asarray(env.tool_pose_at_hand()[0])
             overlapping = sorted({p[3] for body in obstacles for p in
                                   pb.getClosestPoints(robot.body, body, 0.0,
                                                       physicsClientId=client)})

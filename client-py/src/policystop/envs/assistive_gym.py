@@ -287,15 +287,44 @@ class AssistiveGymAdapter(gym.Env):
         robot = self.env.robot
         return np.asarray(robot.get_joint_angles(robot.right_arm_joint_indices), np.float64)
 
-    def solve_ik(self, position, orientation, iterations: int = 20) -> np.ndarray:
-        """Arm joint angles that put the tool at the given world pose (pybullet's IK)."""
-        robot = self.env.robot
+    def tool_pose_at_hand(self):
+        """The tool's pose that the hand's joint angles give (the tool body follows only through
+        the physics, so after a joint reset it has not moved yet)."""
+        return pb.multiplyTransforms(*self._ee_pose(), *self._tool_offset)
+
+    def solve_ik(self, position, orientation, iterations: int = 20, rest=None) -> np.ndarray:
+        """Arm joint angles that put the tool at the given world pose (pybullet's IK); with `rest`
+        (arm joint angles) the IK's null space is pulled to that posture within the arm's limits,
+        the gripper's joints held where they are."""
+        robot, client = self.env.robot, self.env.id
         inverse = pb.invertTransform(*self._tool_offset)
         ee_position, ee_orientation = pb.multiplyTransforms(position, orientation, *inverse)
+        null_space = {} if rest is None else self._null_space(rest)
         solution = pb.calculateInverseKinematics(
             robot.body, robot.right_end_effector, ee_position, ee_orientation,
-            maxNumIterations=iterations, physicsClientId=self.env.id)
+            maxNumIterations=iterations, physicsClientId=client, **null_space)
         return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
+
+    def _null_space(self, rest) -> dict:
+        robot, client = self.env.robot, self.env.id
+        arm = dict(zip(robot.right_arm_joint_indices, range(len(rest))))
+        lower, upper, rests = [], [], []
+        for joint in range(pb.getNumJoints(robot.body, physicsClientId=client)):
+            if pb.getJointInfo(robot.body, joint, physicsClientId=client)[2] == pb.JOINT_FIXED:
+                continue
+            angle = pb.getJointState(robot.body, joint, physicsClientId=client)[0]
+            if joint in arm:  # the arm: its limits (continuous joints +-2 pi) and the posture
+                i = arm[joint]
+                lo, hi = robot.right_arm_lower_limits[i], robot.right_arm_upper_limits[i]
+                lower.append(lo if np.isfinite(lo) else -2 * np.pi)
+                upper.append(hi if np.isfinite(hi) else 2 * np.pi)
+                rests.append(float(rest[i]))
+            else:
+                lower.append(angle - 1e-3)
+                upper.append(angle + 1e-3)
+                rests.append(angle)
+        return dict(lowerLimits=lower, upperLimits=upper, restPoses=rests,
+                    jointRanges=[h - lo for lo, h in zip(lower, upper)])
 
 
 def _shape(value):

@@ -73,40 +73,6 @@ class AssistiveFeedingExpert(WaypointExpert):
                         tolerance=0.002)
 
 
-def tool_pose_at_hand(env: AssistiveGymAdapter):
-    """The tool's pose that the hand's joint angles give (the tool body follows only through the
-    physics, so after a joint reset it has not moved yet)."""
-    return pb.multiplyTransforms(*env._ee_pose(), *env._tool_offset)
-
-
-def null_space_ik(env: AssistiveGymAdapter, position, orientation, rest, iterations=20):
-    """Arm joint angles that put the tool at the given pose, the IK's null space pulled to the arm
-    posture `rest` (the gripper's joints held where they are)."""
-    robot, client = env.env.robot, env.env.id
-    ee = pb.multiplyTransforms(position, orientation, *pb.invertTransform(*env._tool_offset))
-    arm = dict(zip(robot.right_arm_joint_indices, range(len(rest))))
-    lower, upper, rests = [], [], []
-    for joint in range(pb.getNumJoints(robot.body, physicsClientId=client)):
-        if pb.getJointInfo(robot.body, joint, physicsClientId=client)[2] == pb.JOINT_FIXED:
-            continue
-        angle = pb.getJointState(robot.body, joint, physicsClientId=client)[0]
-        if joint in arm:  # the arm: its limits (continuous joints +-2 pi) and the posture
-            i = arm[joint]
-            lo, hi = robot.right_arm_lower_limits[i], robot.right_arm_upper_limits[i]
-            lower.append(lo if np.isfinite(lo) else -2 * np.pi)
-            upper.append(hi if np.isfinite(hi) else 2 * np.pi)
-            rests.append(float(rest[i]))
-        else:
-            lower.append(angle - 1e-3)
-            upper.append(angle + 1e-3)
-            rests.append(angle)
-    solution = pb.calculateInverseKinematics(
-        robot.body, robot.right_end_effector, ee[0], ee[1], lowerLimits=lower, upperLimits=upper,
-        jointRanges=[h - lo for lo, h in zip(lower, upper)], restPoses=rests,
-        maxNumIterations=iterations, physicsClientId=client)
-    return np.asarray([solution[i] for i in robot.right_arm_ik_indices], np.float64)
-
-
 class NullSpaceExpert(WaypointExpert):
     """A waypoint expert whose IK is pulled to a posture of its own (`rest`, set at reset), for
     the fork's tasks where pybullet's plain IK swings the Jaco's elbow into the furniture."""
@@ -116,8 +82,8 @@ class NullSpaceExpert(WaypointExpert):
     def act(self, observation=None) -> np.ndarray:
         self._advance(self.plan())
         q = self.env.joint_positions()
-        target = null_space_ik(self.env, self.commanded_position, self.commanded_orientation,
-                               self.rest)
+        target = self.env.solve_ik(self.commanded_position, self.commanded_orientation,
+                                   rest=self.rest)
         action = (target - q) / self.gain + self.rng.normal(0.0, self.action_noise, q.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
@@ -173,14 +139,14 @@ class AssistiveScratchItchExpert(NullSpaceExpert):
         for attempt in range(tries):
             rest = start if attempt == 0 else start + self.rng.uniform(-1.5, 1.5, start.shape)
             pb.restoreState(saved, physicsClientId=client)
-            q = null_space_ik(self.env, pose, self.orientation, rest, iterations=100)
+            q = self.env.solve_ik(pose, self.orientation, iterations=100, rest=rest)
             for joint, angle in zip(robot.right_arm_joint_indices, q):
                 pb.resetJointState(robot.body, joint, angle, physicsClientId=client)
-            miss = np.linalg.norm(np.asarray(tool_pose_at_hand(self.env)[0]) - pose)
+            miss = np.linalg.norm(np.asarray(self.env.tool_pose_at_hand()[0]) - pose)
             gaps = [point[8] for body in (fork.furniture.body, fork.human.body)
                     for point in pb.getClosestPoints(robot.body, body, 0.05,
                                                      physicsClientId=client)]
-            cost = 10 * miss - min(gaps + [0.05])  # a cm of miss outweighs 1 mm of clearance
+            cost = 10 * miss - min(gaps + [0.05])  # a mm of miss weighs as a cm of clearance
             if cost < best_cost:
                 best, best_cost = rest, cost
         pb.restoreState(saved, physicsClientId=client)
