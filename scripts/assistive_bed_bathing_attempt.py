@@ -36,8 +36,7 @@ import pybullet as pb
 from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.geometry import frame_from_axes, horizontal, rotation_matrix
 from policystop.envs.robot import ACTION_SCALE
-from policystop.experts.assistive import NullSpaceExpert
-from policystop.experts.base import Waypoint
+from policystop.experts.base import Waypoint, WaypointExpert
 from policystop.experts.contact import PressRegulator
 from policystop.experts.runner import expert_seed
 
@@ -48,7 +47,7 @@ FIRST_CHECKED_LINK = 3  # from the elbow on: the Jaco's base sits inside the nig
 WIPE_END = 0.95
 
 
-class BedBathingAttempt(NullSpaceExpert):
+class BedBathingAttempt(WaypointExpert):
     def __init__(self, env: AssistiveGymAdapter, seed: int, args: argparse.Namespace):
         super().__init__(env, seed)
         self.args = args

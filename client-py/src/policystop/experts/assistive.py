@@ -26,7 +26,6 @@ import pybullet as pb
 
 from policystop.envs.assistive_gym import AssistiveGymAdapter
 from policystop.envs.geometry import rotation_matrix
-from policystop.envs.robot import ACTION_SCALE
 from policystop.experts.base import Waypoint, WaypointExpert
 from policystop.experts.contact import PressRegulator
 
@@ -73,22 +72,7 @@ class AssistiveFeedingExpert(WaypointExpert):
                         tolerance=0.002)
 
 
-class NullSpaceExpert(WaypointExpert):
-    """A waypoint expert whose IK is pulled to a posture of its own (`rest`, set at reset), for
-    the fork's tasks where pybullet's plain IK swings the Jaco's elbow into the furniture."""
-
-    gain = ACTION_SCALE  # the joint error that commands a full action
-
-    def act(self, observation=None) -> np.ndarray:
-        self._advance(self.plan())
-        q = self.env.joint_positions()
-        target = self.env.solve_ik(self.commanded_position, self.commanded_orientation,
-                                   rest=self.rest)
-        action = (target - q) / self.gain + self.rng.normal(0.0, self.action_noise, q.shape)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
-
-
-class AssistiveScratchItchExpert(NullSpaceExpert):
+class AssistiveScratchItchExpert(WaypointExpert):
     tip_link = 1  # the scratcher's tip, one of the two links whose contacts the fork counts
     touch_force = 0.3  # N on the tool: the descent has touched
     lift = 0.02  # m the tip rises between taps

@@ -33,6 +33,7 @@ class WaypointExpert:
     hold still); they may keep a phase (state machine) between calls."""
 
     action_noise = 0.02
+    gain = ACTION_SCALE  # the joint error that commands a full action
 
     def __init__(self, env: CaregivingEnv, seed: int):
         self.env = env
@@ -40,6 +41,10 @@ class WaypointExpert:
         self.speed_scale = float(self.rng.uniform(0.8, 1.2))
         self.commanded_position: np.ndarray | None = None
         self.commanded_orientation: np.ndarray | None = None
+        # Joint angles the IK's null space is pulled to; None: the env's own (our envs' home
+        # pose). The fork's demonstrators set one, since pybullet's plain IK swings the Jaco's
+        # elbow into the furniture there.
+        self.rest: np.ndarray | None = None
 
     def reset(self) -> None:
         """Call after env.reset: starts from the tool's actual pose."""
@@ -61,8 +66,8 @@ class WaypointExpert:
             self._advance(waypoint)
         q = self.env.joint_positions()
         q_target = self.env.solve_ik(self.commanded_position, self.commanded_orientation,
-                                     iterations=20)
-        action = (q_target - q) / ACTION_SCALE
+                                     iterations=20, rest=self.rest)
+        action = (q_target - q) / self.gain
         action += self.rng.normal(0.0, self.action_noise, action.shape)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
