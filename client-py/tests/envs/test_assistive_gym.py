@@ -280,7 +280,7 @@ def test_the_adapter_ends_at_the_first_success_when_asked():
     assert terminated and not truncated and info["success"]
 
 
-def test_the_scratch_itch_demonstrator_touches_then_taps_either_side_of_the_itch():
+def test_the_scratch_itch_demonstrator_touches_then_presses_either_side_of_the_itch():
     from policystop.envs.geometry import rotation_matrix
     from policystop.experts import make_expert
 
@@ -293,7 +293,7 @@ def test_the_scratch_itch_demonstrator_touches_then_taps_either_side_of_the_itch
     def recording_plan():
         waypoint = plan()
         if expert.phase == "tap" and expert.taps:
-            taps.append((expert.taps, waypoint.position))
+            taps.append((expert.taps, waypoint.position, expert.regulator.depth))
         return waypoint
 
     expert.plan = recording_plan
@@ -312,18 +312,18 @@ def test_the_scratch_itch_demonstrator_touches_then_taps_either_side_of_the_itch
     target, axis, normal = expert.itch()  # the fake's person holds still
     assert abs(axis @ normal) < 1e-9 and np.isclose(np.linalg.norm(normal), 1.0)
     offset = rotation_matrix(expert.orientation) @ expert.tip_offset
-    count = np.array([n for n, _ in taps])
-    along = np.array([(position + offset - target) @ axis for _, position in taps])
-    out = np.array([(position + offset - target) @ normal for _, position in taps])
+    count = np.array([n for n, _, _ in taps])
+    along = np.array([(position + offset - target) @ axis for _, position, _ in taps])
+    out = np.array([(position + offset - target) @ normal for _, position, _ in taps])
+    depth = np.array([depth for _, _, depth in taps])
     # the tap points alternate between the two sides of the itch along the limb, switching
-    # every `tap_steps`, the first step on each new side lifted off the limb
+    # every `tap_steps`, each pressed into the limb as deep as the force regulator says
     np.testing.assert_allclose(np.abs(along), expert.reach_out, atol=1e-9)
     new_side = count % expert.tap_steps == 0
     switched = np.sign(along[1:]) != np.sign(along[:-1])
     np.testing.assert_array_equal(switched, new_side[1:])
     assert switched.sum() >= 3
-    np.testing.assert_allclose(out[new_side], expert.lift, atol=1e-9)
-    assert np.all(out[~new_side] < expert.lift)
+    np.testing.assert_allclose(out, -depth, atol=1e-9)
 
 
 # ------------------------------------------------------------------ the CLI, end to end

@@ -10,13 +10,14 @@ until the fork counts 6 of its 8 particles eaten (within 3 cm of the mouth).
 
 Scratch Itch: the fork counts a scratch on each step whose tool contact within 2.5 cm of the itch
 lies more than 1 cm from the last one counted, and needs 25. The person's arm is compliant and
-the scratcher's tip grips it, so sliding the tip drags the arm along and the contact hardly moves
-on the skin; the demonstrator taps instead. It brings the tip above the itch along the limb's
-normal, lowers it until it touches, then commands the tip 3 cm to either side of the itch along
-the limb in turn, lifting it 2 cm on the way and pressing with about 1 N. It keeps the
-scratcher's starting orientation, so where the scratcher's body meets the person before its tip
-reaches the itch it fails (most of its failures, docs/assistive-gym.md). The IK is pulled to a
-posture, found by random restarts, that reaches the itch clear of the wheelchair and the person.
+the scratcher's tip grips it, so a slow slide drags the arm along and the contact hardly moves on
+the skin. The demonstrator brings the tip above the itch along the limb's normal, lowers it until
+it touches, then swings it from one side of the itch to the other along the limb, commanded 3 cm
+out at 3 cm a step and six steps a side, pressing with about 1 N. It keeps the scratcher's
+starting orientation, so where the scratcher's body meets the person before its tip reaches the
+itch it fails (most of its failures, docs/assistive-gym.md). The IK is pulled to a posture that
+reaches the itch clear of the wheelchair and the person, chosen from the same candidates in every
+episode, so that it follows from the scene the policy sees.
 """
 
 from __future__ import annotations
@@ -72,11 +73,15 @@ class AssistiveFeedingExpert(WaypointExpert):
                         tolerance=0.002)
 
 
+# The posture search's candidates for the 7 arm joints: none, then 39 drawn once (seed 0), each
+# joint within 1.5 rad.
+POSTURE_OFFSETS = np.vstack([np.zeros(7), np.random.default_rng(0).uniform(-1.5, 1.5, (39, 7))])
+
+
 class AssistiveScratchItchExpert(WaypointExpert):
     tip_link = 1  # the scratcher's tip, one of the two links whose contacts the fork counts
     touch_force = 0.3  # N on the tool: the descent has touched
-    lift = 0.02  # m the tip rises between taps
-    tap_steps = 6  # steps per tap: one lifted, the rest pressed
+    tap_steps = 6  # steps on each side of the itch
 
     def __init__(self, env: AssistiveGymAdapter, seed: int):
         super().__init__(env, seed)
@@ -111,17 +116,19 @@ class AssistiveScratchItchExpert(WaypointExpert):
     def tool_for_tip_at(self, point: np.ndarray) -> np.ndarray:
         return point - rotation_matrix(self.orientation) @ self.tip_offset
 
-    def reaching_posture(self, tries: int = 40) -> np.ndarray:
+    def reaching_posture(self) -> np.ndarray:
         """A null-space posture whose IK solution puts the tip on the itch, farthest from the
-        wheelchair and the person among those that reach it (joints reset to try, then undone)."""
+        wheelchair and the person among those that reach it (joints reset to try, then undone).
+        The candidates are the same offsets from the start pose in every episode, so the posture
+        is a function of the scene, which the policy sees, not of the demonstrator's seed."""
         fork, client = self.env.env, self.env.env.id
         robot = fork.robot
         start = self.env.joint_positions()
         pose = self.tool_for_tip_at(self.itch()[0])
         saved = pb.saveState(physicsClientId=client)
         best, best_cost = start, np.inf
-        for attempt in range(tries):
-            rest = start if attempt == 0 else start + self.rng.uniform(-1.5, 1.5, start.shape)
+        for offset in POSTURE_OFFSETS:  # the Jaco's 7 arm joints
+            rest = start + offset
             pb.restoreState(saved, physicsClientId=client)
             q = self.env.solve_ik(pose, self.orientation, iterations=100, rest=rest)
             for joint, angle in zip(robot.right_arm_joint_indices, q):
@@ -157,12 +164,12 @@ class AssistiveScratchItchExpert(WaypointExpert):
                             speed=0.004, tolerance=0.003)
         self.taps += 1
         depth = self.regulator.update(force)
-        if self.taps % self.tap_steps == 0:  # lifted while it moves to the other point
-            depth = -self.lift
         side = 1 if (self.taps // self.tap_steps) % 2 == 0 else -1
         point = target + side * self.reach_out * axis - normal * depth
-        return Waypoint(self.tool_for_tip_at(point), self.orientation, speed=0.02,
-                        tolerance=0.002)
+        # at full speed to the other side: the default slowdown over the last 5 cm covers the
+        # whole 6 cm swing, and the fork counts a scratch only every 1 cm of contact travel
+        return Waypoint(self.tool_for_tip_at(point), self.orientation, speed=0.03,
+                        tolerance=0.002, slow_radius=0.0)
 
 
 ASSISTIVE_EXPERTS = {"feeding": AssistiveFeedingExpert, "scratch_itch": AssistiveScratchItchExpert}
