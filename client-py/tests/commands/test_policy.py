@@ -27,10 +27,11 @@ def test_train_policy_then_benchmark(tmp_path, capsys):
     small = ["--down-dims", "16,32", "--horizon", "8", "--n-action-steps", "4", "--inference-steps", "3",
              "--batch-size", "16", "--eval-every", "4", "--threads", "1"]
     assert run_cli("train-policy", "--data", str(demos), "--out", str(out), "--iters", "8",
-                   "--max-episodes", "6", "--seed", "5", *small) == 0
+                   "--max-episodes", "6", "--seed", "5", "--learning-rate", "3e-4", *small) == 0
     checkpoint = load_checkpoint(out)
     assert checkpoint["iteration"] == 8 and checkpoint["config"]["task"] == "feeding"
     assert checkpoint["config"]["down_dims"] == (16, 32) and checkpoint["config"]["seed"] == 5
+    assert checkpoint["config"]["learning_rate"] == 3e-4
     assert len(checkpoint["split"]["train_episodes"]) + len(checkpoint["split"]["val_episodes"]) == 6
     assert [record["iteration"] for record in checkpoint["history"]] == [4, 8]
     assert (tmp_path / "runs" / "policy.log.jsonl").read_text().count("\n") == 2

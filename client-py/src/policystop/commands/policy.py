@@ -39,6 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train_parser.add_argument("--max-episodes", type=int, help="train on the first N demonstrations only")
     train_parser.add_argument("--task", choices=known_tasks(), help="default: the store's `task` attribute")
     train_parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    train_parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate,
+                              help="the small preset trains at 3e-4 (benchmark/presets.py)")
     train_parser.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")),
                               default=defaults.down_dims, help="UNet widths, e.g. 32,64,128")
     train_parser.add_argument("--horizon", type=int, default=defaults.horizon)
@@ -88,6 +90,7 @@ def train_policy_command(args: argparse.Namespace) -> int:
         down_dims=args.down_dims,
         num_inference_steps=args.inference_steps,
         batch_size=args.batch_size,
+        learning_rate=args.learning_rate,
         eval_every=args.eval_every,
         checkpoint_every=args.checkpoint_every,
         seed=args.seed,
