@@ -192,8 +192,12 @@ PRESETS = {
     # at 1000 and 4000 on 68 (seed 0, docs/results/stop-before-harm.md).
     "small": Preset(demos=per_task({"feeding": 250, "bed_bathing": 1000, "scratch_itch": 250,
                                     "arm_manipulation": 250}),
-                    policy_iters=per_task({"feeding": 2000, "bed_bathing": 4000,
-                                           "scratch_itch": 2000, "arm_manipulation": 2000}),
+                    # The fork's Scratch Itch takes the paper preset's 6000: on the calibration
+                    # seeds 200000-200029 its policy succeeded on 4 of 30 at 6000, on
+                    # none at 2000 (docs/assistive-gym.md)
+                    policy_iters={**per_task({"feeding": 2000, "bed_bathing": 4000,
+                                              "scratch_itch": 2000, "arm_manipulation": 2000}),
+                                  "assistive:scratch_itch": 6000},
                     # Scratch itch executes 2 planned actions per call, as at paper size: with 8
                     # its policy succeeded on 14 of 200 calibration rollouts, too few to
                     # calibrate; with 2 on 62 (seed 0, docs/results/stop-before-harm.md)
