@@ -81,6 +81,23 @@ def test_more_calibration_and_dynamics_rollouts_reach_the_detector_stages(tmp_pa
             main(["benchmark", flag, "0", "--workdir", str(tmp_path)])
 
 
+def test_alpha_from_the_command_line_recalibrates_every_bundle(tmp_path):
+    from policystop.cli import main
+
+    paths = TaskPaths(tmp_path / "bed_bathing", tmp_path / "models", "bed_bathing")
+    shipped = BenchmarkConfig(preset_name="small", tasks=("bed_bathing",), workdir=tmp_path)
+    strict = replace(shipped, alpha=0.05)
+    assert (shipped.preset.alpha, strict.preset.alpha) == (0.1, 0.05)
+    # the task's own counts stay: only the rate changes
+    assert strict.preset_for("bed_bathing").calibration_episodes == 1000
+    for kind in ("envelope", "force_forecast", "progress_lag"):
+        assert detector_stage(paths, strict, kind).params["alpha"] == 0.05
+        assert detector_stage(paths, shipped, kind).params["alpha"] == 0.1
+    for alpha in ("0", "1", "-0.1", "nan"):
+        with pytest.raises(SystemExit, match="--alpha must be in \\(0, 1\\)"):
+            main(["benchmark", "--alpha", alpha, "--workdir", str(tmp_path)])
+
+
 def test_a_task_takes_its_own_counts_and_the_command_line_overrides_them(tmp_path):
     shipped = BenchmarkConfig(preset_name="small", tasks=("feeding", "bed_bathing"),
                               workdir=tmp_path)

@@ -263,6 +263,9 @@ class BenchmarkConfig:
     # Unlabelled policy rollouts the dynamics-learning kinds learn from (seeds 300000...); None:
     # the preset's.
     dynamics_episodes: int | None = None
+    # The false-stop rate every bundle is calibrated to; None: the preset's (the paper's
+    # targets are stated at 0.05, the embedded default runs at 0.1).
+    alpha: float | None = None
     tasks: tuple[str, ...] = ("feeding",)
     workdir: Path = Path("runs/benchmark")
     report: Path = Path("report")
@@ -278,8 +281,11 @@ class BenchmarkConfig:
 
     @property
     def preset(self) -> Preset:
-        """The preset with the command line's counts, which replace the tasks' own too."""
+        """The preset with the command line's counts, which replace the tasks' own too, and
+        its alpha."""
         preset = PRESETS[self.preset_name]
+        if self.alpha is not None:
+            preset = replace(preset, alpha=self.alpha)
         for count in OVERRIDABLE_COUNTS:
             if getattr(self, count) is not None:
                 preset = replace(preset, **{count: getattr(self, count)}, task_counts={

@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dynamics-episodes", type=int, metavar="N",
                    help="unlabelled policy rollouts for the kinds that learn the dynamics, seeds "
                         "300000... (default: the preset's: 200)")
+    p.add_argument("--alpha", type=float, metavar="A",
+                   help="the false-stop rate every bundle is calibrated to (default: the "
+                        "preset's: 0.1 embedded, 0.05 at paper size)")
     p.add_argument("--demonstrations", default=defaults.demonstrations, metavar="SOURCE",
                    help="where the demonstrations come from: scripted (default; collected), "
                         "ppo:<model dir> (a train-expert model; collected), teleop:<zarr> or the "
@@ -53,6 +56,8 @@ def benchmark_command(args: argparse.Namespace) -> int:
         if getattr(args, count) is not None and getattr(args, count) < 1:
             raise SystemExit(f"--{count.replace('_', '-')} must be at least 1, got "
                              f"{getattr(args, count)}")
+    if args.alpha is not None and not 0.0 < args.alpha < 1.0:
+        raise SystemExit(f"--alpha must be in (0, 1), got {args.alpha}")
     calibrates_on_rollouts = PRESETS[args.preset].calibration_source == "rollouts"
     if args.calibration_episodes is not None and not calibrates_on_rollouts:
         raise SystemExit(f"--calibration-episodes: the {args.preset} preset calibrates on "
@@ -67,5 +72,5 @@ def benchmark_command(args: argparse.Namespace) -> int:
     return run(BenchmarkConfig(
         preset_name=args.preset, **{count: getattr(args, count) for count in OVERRIDABLE_COUNTS},
         tasks=tuple(tasks), workdir=args.workdir, report=args.report, stages=args.stages,
-        seed=args.seed, server=args.server, server_bin=args.server_bin, workers=args.workers,
-        token=token, demonstrations=args.demonstrations))
+        alpha=args.alpha, seed=args.seed, server=args.server, server_bin=args.server_bin,
+        workers=args.workers, token=token, demonstrations=args.demonstrations))
