@@ -44,7 +44,7 @@ from policystop.calibrate import alpha_split, functional_conformal
 from policystop.data import EpisodeStore
 from policystop.detectors import Trajectory, make_detector, score_episodes, split_train_val
 from policystop.detectors.base import Detector
-from policystop.detectors.combination import EitherScorer, act_width
+from policystop.detectors.combination import EitherScorer, act_width, combined_sensors
 from policystop.detectors.progress_lag import ProgressLagScorer, progress_rate
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.evaluate import ground_truth_events
@@ -64,11 +64,13 @@ VARIANTS = {
     # differences in the rollouts they learnt from
     + [dict(judge="envelope", plan_steps=h, error_inflation=False, rollouts=True, members=3)
        for h in (4, 8)],
-    # the first without the rollouts, to show what they teach; then without squashed inputs; the
-    # last forecasts the rollouts' safety signals against their limits, not the observed force
+    # the first without the rollouts, to show what they teach; then without squashed inputs; then
+    # forecasting the rollouts' safety signals against their limits, not the observed force; the
+    # last two also read the monitor's own sensors (contact force, tool and link clearance)
     "force_forecast": [dict(rollouts=False)]
     + [dict(rollouts=True, members=m, plan_steps=h) for m, h in ((1, 8), (3, 4), (3, 8), (5, 8))]
-    + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")],
+    + [dict(rollouts=True, squash_inputs=False), dict(rollouts=True, target="safety_margin")]
+    + [dict(rollouts=True, sensors=True, target=t) for t in ("tool_force", "safety_margin")],
     # it learns only from the rollouts (a wider network, 256 x 3, was stopped unfinished after
     # 25 minutes of fitting on Bed Bathing: docs/results/stop-before-harm.md)
     "progress_lag": [dict(rollouts=True)]
@@ -113,7 +115,7 @@ def rescored(detector: Detector, config: dict) -> Detector:
 
 def prefix_scores(detector: Detector, episodes: list) -> list[np.ndarray]:
     return score_episodes(detector.module, episodes, detector.aggregation,
-                          plan_steps=detector.plan_steps)
+                          plan_steps=detector.plan_steps, n_sensors=len(detector.sensors))
 
 
 def outcomes(scores: list[np.ndarray], thresholds, rollouts: EpisodeStore) -> dict:
@@ -216,7 +218,7 @@ def bundle_outcomes(path: Path, rollouts: EpisodeStore, alpha: float, seed: int,
     variant's are: the estimate the benchmark served, beside the bound, without a refit."""
     module, manifest = load_bundle(path)
     scores = score_episodes(module, [Trajectory.of(e) for e in rollouts], manifest.aggregation,
-                            plan_steps=manifest.plan_steps)
+                            plan_steps=manifest.plan_steps, n_sensors=len(manifest.sensors))
     config = {"bundle": str(path), **manifest.training.get("config", {})}
     return scored_result(manifest.kind, config, 0.0, scores, rollouts, alpha, seed, split_seeds)
 
@@ -239,8 +241,11 @@ def either_scorer(detector: Detector, partner: Detector, thresholds: list) -> Ei
     """The served combination's scorer (`combination.combine_bundles`) over the fitted modules,
     at the components' calibrated thresholds."""
     width = lambda d: act_width(d.module.scaler.act_offset.numel(), d.plan_steps)  # noqa: E731
+    obs_width = lambda d: d.module.scaler.obs_offset.numel() + len(d.sensors)  # noqa: E731
+    combined_sensors(list(detector.sensors), list(partner.sensors))  # refuses two different ones
     return EitherScorer(detector.module, partner.module, detector.aggregation,
                         partner.aggregation, MAX_EPISODE_STEPS, width(detector), width(partner),
+                        obs_width(detector), obs_width(partner),
                         *(torch.as_tensor(t) for t in thresholds)).eval()
 
 
@@ -265,7 +270,8 @@ def evaluate_pair(pair: tuple[str, str], configs: dict[str, dict], train: list, 
     scorer = either_scorer(fitted[pair[0]][0], fitted[pair[1]][0],
                            [c.thresholds for c in calibrations])
     either = score_episodes(scorer, episodes, "instantaneous",
-                            plan_steps=max(fitted[kind][0].plan_steps for kind in pair))
+                            plan_steps=max(fitted[kind][0].plan_steps for kind in pair),
+                            n_sensors=max(len(fitted[kind][0].sensors) for kind in pair))
     results.append({"kind": "_or_".join(pair), "config": {k: configs[k] for k in pair},
                     "seconds": sum(fitted[k][2] for k in pair),
                     **outcomes(either, np.zeros(MAX_EPISODE_STEPS), rollouts)})

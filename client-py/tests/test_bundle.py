@@ -1,4 +1,4 @@
-"""The manifest as Python writes and reads it: the optional plan_steps field."""
+"""The manifest as Python writes and reads it: the optional plan_steps and sensors fields."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from policystop.bundle import MAX_PLAN_STEPS, BundleError, Manifest
+from policystop.bundle import MAX_PLAN_STEPS, MAX_SENSORS, BundleError, Manifest
 
 
 def manifest(**fields) -> Manifest:
@@ -26,3 +26,21 @@ def test_plan_steps_round_trip_and_stay_within_the_servers_limit():
     for bad in (-1, MAX_PLAN_STEPS + 1, 2.5):
         with pytest.raises(BundleError, match="plan_steps"):
             manifest(plan_steps=bad).validate()
+
+
+def test_a_manifest_without_sensors_reads_none_and_its_obs_rows_are_the_observation():
+    raw = json.loads(manifest().to_json())
+    del raw["sensors"]   # as bundles made before the field existed
+    older = Manifest.from_json(json.dumps(raw))
+    assert older.sensors == [] and older.obs_width == older.obs_dim
+
+
+def test_sensors_round_trip_widen_the_obs_rows_and_stay_within_the_servers_limits():
+    named = Manifest.from_json(manifest(sensors=["contact_force", "tool_clearance"]).to_json())
+    assert named.sensors == ["contact_force", "tool_clearance"]
+    assert named.obs_width == named.obs_dim + 2
+    manifest(sensors=[f"s{i}" for i in range(MAX_SENSORS)]).validate()
+    for bad in ([f"s{i}" for i in range(MAX_SENSORS + 1)], ["a", "a"], [""], ["x" * 65], [3],
+                "contact_force"):
+        with pytest.raises(BundleError, match="sensors"):
+            manifest(sensors=bad).validate()

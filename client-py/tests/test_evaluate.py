@@ -152,7 +152,7 @@ class ScoringClient:
         from policystop.client.values import EpisodeScores
 
         results = []
-        for obs, act, plan in episodes:
+        for obs, act, plan, sensors in episodes:
             scores = np.arange(1, len(obs) + 1) / 50 + 0.01 * self.scored
             stop = np.flatnonzero(scores > 1.0)
             results.append(EpisodeScores(str(self.scored), scores.astype(np.float32),

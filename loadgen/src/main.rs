@@ -15,6 +15,9 @@
 mod procstat;
 
 /// The client generated from proto/policystop/v1/policystop.proto (see build.rs).
+// StopCheckResponse's `opened` (the detector's info, sensor names included) outweighs its
+// `decision`; it is sent once per session, so the size of the oneof costs nothing worth boxing.
+#[allow(clippy::large_enum_variant)]
 mod pb {
     tonic::include_proto!("policystop.v1");
 }
@@ -175,6 +178,7 @@ async fn run(cli: &Cli) -> anyhow::Result<Value> {
                 obs_dim: info.obs_dim as usize,
                 act_dim: info.act_dim as usize,
                 plan_len: plan_len(&info),
+                sensor_len: info.sensors.len(),
                 steps: *steps,
                 episodes: *episodes,
                 rate_hz: *rate_hz,
@@ -224,7 +228,8 @@ impl Values {
 }
 
 /// Values of one step's plan for a detector that declares one (0: it needs none). The load
-/// generator sends zeros: what a plan holds does not change what scoring it costs.
+/// generator sends zeros for plans and sensor readings (one per channel the detector declares):
+/// what they hold does not change what scoring them costs.
 fn plan_len(info: &pb::DetectorInfo) -> usize {
     info.plan_steps as usize * info.act_dim as usize
 }
@@ -235,6 +240,7 @@ struct SessionSpec {
     obs_dim: usize,
     act_dim: usize,
     plan_len: usize,
+    sensor_len: usize,
     steps: usize,
     episodes: usize,
     rate_hz: f64,
@@ -376,6 +382,7 @@ async fn run_episode(
                 observation: values.vec(spec.obs_dim),
                 action: values.vec(spec.act_dim),
                 planned_actions: vec![0.0; spec.plan_len],
+                sensors: vec![0.0; spec.sensor_len],
             })),
         };
         let sent = Instant::now();
@@ -485,6 +492,7 @@ async fn score_episodes(
             observations: values.vec(steps * obs_dim),
             actions: values.vec(steps * act_dim),
             planned_actions: vec![0.0; steps * plan_len(info)],
+            sensors: vec![0.0; steps * info.sensors.len()],
         })
         .collect();
     let requests: Vec<pb::ScoreEpisodesRequest> = test_set
@@ -572,6 +580,7 @@ async fn memory(
         obs_dim: info.obs_dim as usize,
         act_dim: info.act_dim as usize,
         plan_len: plan_len(info),
+        sensor_len: info.sensors.len(),
         steps,
         episodes: 1,
         rate_hz: 0.0,
@@ -608,7 +617,7 @@ async fn memory(
         let _ = t.await;
     }
     let errors = failures.lock().unwrap_or_else(|p| p.into_inner()).clone();
-    let buffered_kib = (steps * (spec.obs_dim + spec.act_dim + spec.plan_len) * 4) as f64 / 1024.0;
+    let buffered_kib = (steps * (spec.obs_dim + spec.sensor_len + spec.act_dim + spec.plan_len) * 4) as f64 / 1024.0;
     let per_session = (held as f64 - before as f64) / sessions as f64;
     Ok(json!({
         "mode": "memory",
@@ -656,6 +665,7 @@ async fn hold_session(
                 observation: values.vec(spec.obs_dim),
                 action: values.vec(spec.act_dim),
                 planned_actions: vec![0.0; spec.plan_len],
+                sensors: vec![0.0; spec.sensor_len],
             })),
         })
         .await?;

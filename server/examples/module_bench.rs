@@ -22,8 +22,9 @@ fn main() -> anyhow::Result<()> {
     tch::set_num_threads(1);
     let _g = tch::no_grad_guard();
     let d = load_bundle("b", &dir, policystop_server::device::ComputeDevice::Cpu)?;
-    // act rows as the module reads them: the action, then its plan where the bundle declares one
-    let (od, ad, h) = (d.manifest.obs_dim, d.manifest.act_width(), d.manifest.max_horizon);
+    // rows as the module reads them: the observation, then its sensor readings, and the action,
+    // then its plan, where the bundle declares them
+    let (od, ad, h) = (d.manifest.obs_width(), d.manifest.act_width(), d.manifest.max_horizon);
     let mut samples = Vec::new();
     let (mut early, mut late) = (Vec::new(), Vec::new());
     let mut first = Vec::new();

@@ -17,6 +17,10 @@ pub const MANIFEST_FILE: &str = "manifest.json";
 /// Most planned actions per step a bundle may declare: a diffusion policy's chunk is 8-16 long,
 /// and every buffered step of every session holds its plan.
 pub const MAX_PLAN_STEPS: usize = 64;
+/// Most monitor sensor channels a bundle may declare, and the longest name of one: the names go
+/// into every session's opening answer and into refusal details.
+pub const MAX_SENSORS: usize = 32;
+pub const MAX_SENSOR_NAME_BYTES: usize = 64;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -63,6 +67,10 @@ pub struct Manifest {
     /// none.
     #[serde(default)]
     pub plan_steps: usize,
+    /// Names of the monitor sensor channels the module reads with every step, in the order of
+    /// its obs columns; empty (older bundles): none.
+    #[serde(default)]
+    pub sensors: Vec<String>,
 }
 
 impl Manifest {
@@ -90,6 +98,7 @@ impl Manifest {
         if self.act_dim.checked_mul(1 + self.plan_steps).is_none() {
             return invalid(format!("act_dim {} x (1 + plan_steps {}) overflows", self.act_dim, self.plan_steps));
         }
+        self.validate_sensors()?;
         // The module must sit inside the bundle directory: no paths, no parent references.
         if self.module_file.is_empty()
             || self.module_file.contains(['/', '\\'])
@@ -123,6 +132,30 @@ impl Manifest {
         Ok(())
     }
 
+    /// The sensor list: a client is told to send one value per name, in order, so a name must
+    /// say which channel it is (not empty, not repeated).
+    fn validate_sensors(&self) -> Result<(), BundleError> {
+        let invalid = |m: String| Err(BundleError::ManifestInvalid(m));
+        if self.sensors.len() > MAX_SENSORS {
+            return invalid(format!("{} sensors, at most {MAX_SENSORS}", self.sensors.len()));
+        }
+        for (i, name) in self.sensors.iter().enumerate() {
+            if name.is_empty() {
+                return invalid(format!("sensors[{i}] is empty: every sensor channel needs a name"));
+            }
+            if name.len() > MAX_SENSOR_NAME_BYTES {
+                return invalid(format!("sensors[{i}] is {} bytes long, at most {MAX_SENSOR_NAME_BYTES}", name.len()));
+            }
+            if let Some(first) = self.sensors[..i].iter().position(|earlier| earlier == name) {
+                return invalid(format!("sensors[{i}] `{name}` repeats sensors[{first}]"));
+            }
+        }
+        if self.obs_dim.checked_add(self.sensor_dim()).is_none() {
+            return invalid(format!("obs_dim {} + {} sensors overflows", self.obs_dim, self.sensor_dim()));
+        }
+        Ok(())
+    }
+
     /// The threshold in force at step `index`, if calibrated.
     pub fn threshold(&self, index: usize) -> Option<f32> {
         self.calibration.as_ref().and_then(|c| c.thresholds.get(index).copied())
@@ -136,6 +169,16 @@ impl Manifest {
     /// Width of one row of the module's `act` input: the executed action, then its plan.
     pub fn act_width(&self) -> usize {
         self.act_dim + self.plan_width()
+    }
+
+    /// Values of one step's sensor readings (0: the module reads none).
+    pub fn sensor_dim(&self) -> usize {
+        self.sensors.len()
+    }
+
+    /// Width of one row of the module's `obs` input: the observation, then its sensor readings.
+    pub fn obs_width(&self) -> usize {
+        self.obs_dim + self.sensor_dim()
     }
 }
 
@@ -163,12 +206,18 @@ impl Manifest {
                 n_conformal: Some(10),
             }),
             plan_steps: 0,
+            sensors: Vec::new(),
         }
     }
 
     /// The same manifest for a module that reads `plan_steps` planned actions with every step.
     pub fn with_plan_steps(self, plan_steps: usize) -> Self {
         Manifest { plan_steps, ..self }
+    }
+
+    /// The same manifest for a module that reads these monitor sensor channels with every step.
+    pub fn with_sensors(self, sensors: &[&str]) -> Self {
+        Manifest { sensors: sensors.iter().map(|&name| name.to_owned()).collect(), ..self }
     }
 }
 
@@ -248,7 +297,7 @@ pub fn load_bundle(name: &str, dir: &Path, device: ComputeDevice) -> Result<Dete
         return Err(BundleError::HashMismatch { expected: manifest.module_sha256.clone(), actual });
     }
     let module = tch::CModule::load_data_on_device(&mut Cursor::new(bytes), device.torch()).map_err(BundleError::Load)?;
-    let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width()).on_device(device.torch());
+    let module = ScoringModule::new(module, manifest.obs_width(), manifest.act_width()).on_device(device.torch());
     // A module whose ops or constants cannot run on the device fails here, with libtorch's reason.
     scoring::warm_up(&module, manifest.max_horizon).map_err(|source| match device {
         ComputeDevice::Cpu => BundleError::WarmUp(source),
@@ -328,6 +377,38 @@ mod tests {
             Err(BundleError::ManifestSyntax { .. })
         ));
         let huge = manifest_json(r#", "plan_steps": 2"#).replace(r#""act_dim": 2"#, &format!(r#""act_dim": {}"#, usize::MAX / 2));
+        assert!(matches!(Manifest::parse(&huge, Path::new("m")), Err(BundleError::ManifestInvalid(_))));
+    }
+
+    #[test]
+    fn sensors_default_to_none_and_widen_the_modules_obs_rows() {
+        let older = Manifest::parse(&manifest_json(""), Path::new("m")).unwrap();
+        assert_eq!((older.sensors.clone(), older.sensor_dim(), older.obs_width()), (Vec::<String>::new(), 0, 3));
+        let none = Manifest::parse(&manifest_json(r#", "sensors": []"#), Path::new("m")).unwrap();
+        assert_eq!((none.sensor_dim(), none.obs_width()), (0, 3));
+        let m = Manifest::parse(&manifest_json(r#", "sensors": ["contact_force", "tool_clearance"]"#), Path::new("m")).unwrap();
+        assert_eq!(m.sensors, ["contact_force", "tool_clearance"]);
+        assert_eq!((m.sensor_dim(), m.obs_width(), m.act_width()), (2, 5, 2), "act rows are not widened");
+        let names = |n: usize| (0..n).map(|i| format!("\"s{i}\"")).collect::<Vec<_>>().join(", ");
+        assert_eq!(Manifest::parse(&manifest_json(&format!(r#", "sensors": [{}]"#, names(32))), Path::new("m")).unwrap().sensor_dim(), 32);
+        let longest = "x".repeat(64);
+        assert!(Manifest::parse(&manifest_json(&format!(r#", "sensors": ["{longest}"]"#)), Path::new("m")).is_ok());
+
+        let refused = |sensors: String| Manifest::parse(&manifest_json(&format!(r#", "sensors": {sensors}"#)), Path::new("m")).unwrap_err();
+        for (sensors, message) in [
+            (format!("[{}]", names(33)), "invalid manifest: 33 sensors, at most 32".to_owned()),
+            (r#"["force", "clearance", "force"]"#.to_owned(), "invalid manifest: sensors[2] `force` repeats sensors[0]".to_owned()),
+            (r#"["force", ""]"#.to_owned(), "invalid manifest: sensors[1] is empty: every sensor channel needs a name".to_owned()),
+            (format!(r#"["{longest}y"]"#), "invalid manifest: sensors[0] is 65 bytes long, at most 64".to_owned()),
+        ] {
+            let err = refused(sensors.clone());
+            assert!(matches!(err, BundleError::ManifestInvalid(_)), "{sensors}: {err}");
+            assert_eq!(err.to_string(), message, "{sensors}");
+        }
+        for malformed in [r#"["force", 3]"#, r#""force""#, "2"] {
+            assert!(matches!(refused(malformed.to_owned()), BundleError::ManifestSyntax { .. }), "{malformed}");
+        }
+        let huge = manifest_json(r#", "sensors": ["force"]"#).replace(r#""obs_dim": 3"#, &format!(r#""obs_dim": {}"#, usize::MAX));
         assert!(matches!(Manifest::parse(&huge, Path::new("m")), Err(BundleError::ManifestInvalid(_))));
     }
 

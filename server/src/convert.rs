@@ -7,7 +7,8 @@ use crate::pb;
 
 impl From<pb::Step> for Step {
     fn from(step: pb::Step) -> Self {
-        Step { index: step.index, observation: step.observation, action: step.action, planned_actions: step.planned_actions }
+        let pb::Step { index, observation, action, planned_actions, sensors } = step;
+        Step { index, observation, action, planned_actions, sensors }
     }
 }
 
@@ -69,13 +70,36 @@ pub fn detector_info(d: &Detector) -> pb::DetectorInfo {
         torch_version: m.torch_version.clone(),
         schema_version: m.schema_version,
         plan_steps: m.plan_steps as u32,
+        sensors: m.sensors.clone(),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bundle::Manifest;
     use crate::episode::Stop;
+    use crate::scoring::ScoringModule;
+    use std::sync::Arc;
+
+    #[test]
+    fn a_step_carries_its_plan_and_sensors_in() {
+        let wire = pb::Step { index: 4, observation: vec![1.0], action: vec![2.0], planned_actions: vec![3.0], sensors: vec![4.0, 5.0] };
+        let step = Step::from(wire);
+        assert_eq!(step, Step { index: 4, observation: vec![1.0], action: vec![2.0], planned_actions: vec![3.0], sensors: vec![4.0, 5.0] });
+    }
+
+    #[test]
+    fn detector_info_names_the_plan_and_the_sensors_the_detector_needs() {
+        let manifest = Manifest::for_tests(3, 2, 4, Aggregation::RunningMax, None).with_plan_steps(2).with_sensors(&["force", "clearance"]);
+        let module = Arc::new(ScoringModule::never_called(manifest.obs_width(), manifest.act_width()));
+        let info = detector_info(&Detector { name: "d".into(), manifest, module });
+        assert_eq!((info.obs_dim, info.act_dim, info.plan_steps), (3, 2, 2), "the step's own sizes, not the module's widths");
+        assert_eq!(info.sensors, ["force", "clearance"]);
+        let plain = Manifest::for_tests(3, 2, 4, Aggregation::RunningMax, None);
+        let module = Arc::new(ScoringModule::never_called(plain.obs_width(), plain.act_width()));
+        assert!(detector_info(&Detector { name: "p".into(), manifest: plain, module }).sensors.is_empty());
+    }
 
     #[test]
     fn a_decision_reads_unspecified_until_stopped() {

@@ -16,6 +16,9 @@ pub struct Step {
     /// The policy's planned chunk at this step, `plan_steps x act_dim` values where the detector
     /// declares a plan; read by nothing otherwise.
     pub planned_actions: Vec<f32>,
+    /// The monitor's sensor readings at this step, one per channel where the detector declares
+    /// sensors; read by nothing otherwise.
+    pub sensors: Vec<f32>,
 }
 
 /// Why the policy must stop.
@@ -76,6 +79,8 @@ pub fn stops(score: f32, threshold: f32) -> bool {
 
 /// The protocol's name of the plan, in a step and in an episode alike.
 pub const PLANNED_ACTIONS: &str = "planned_actions";
+/// The protocol's name of the sensor readings, in a step and in an episode alike.
+pub const SENSORS: &str = "sensors";
 
 /// The first input check that failed, for a step or a whole episode.
 #[derive(Debug, Clone, PartialEq)]
@@ -88,6 +93,9 @@ pub enum InvalidInput {
     /// `detector` reads the policy's planned chunk, `plan_steps x act_dim` values, with every
     /// step, and none was sent.
     MissingPlan { detector: String, plan_steps: usize, act_dim: usize },
+    /// `detector` reads its monitor sensor channels `sensors`, one value each, with every step,
+    /// and none was sent.
+    MissingSensors { detector: String, sensors: Vec<String> },
 }
 
 impl InvalidInput {
@@ -95,7 +103,7 @@ impl InvalidInput {
         match self {
             InvalidInput::Shape { .. } => StopReason::InvalidShape,
             InvalidInput::NonFinite { .. } => StopReason::NonFiniteInput,
-            InvalidInput::MissingPlan { .. } => StopReason::MissingInput,
+            InvalidInput::MissingPlan { .. } | InvalidInput::MissingSensors { .. } => StopReason::MissingInput,
         }
     }
 }
@@ -127,33 +135,47 @@ pub fn check_inputs<const N: usize>(fields: [(&'static str, &[f32], &[usize]); N
     Ok(())
 }
 
-/// The plan rule of both RPCs: a detector that declares `plan_steps` needs every step's planned
-/// chunk as much as its action, and its absence has a reason of its own, so that a client which
-/// never sends plans learns what it must add; a detector that declares none never reads one, so
-/// a plan sent to it is not checked (a client may always send its plan).
-pub fn check_plan(detector: &str, manifest: &Manifest, plans: &[f32], rows: usize) -> Result<(), InvalidInput> {
-    if manifest.plan_steps == 0 {
-        return Ok(());
+/// The rule of both RPCs for the inputs a detector may declare, the plan then the sensors: a
+/// detector that declares one needs it with every step as much as the action, and its absence
+/// has a reason of its own, so that a client which never sends it learns what it must add; a
+/// detector that declares none never reads it, so whatever is sent there is not checked (a
+/// client may always send its plan and its sensors).
+pub fn check_declared(detector: &str, manifest: &Manifest, plans: &[f32], sensors: &[f32], rows: usize) -> Result<(), InvalidInput> {
+    if manifest.plan_steps > 0 {
+        if plans.is_empty() {
+            let (plan_steps, act_dim) = (manifest.plan_steps, manifest.act_dim);
+            return Err(InvalidInput::MissingPlan { detector: detector.to_owned(), plan_steps, act_dim });
+        }
+        check_inputs([(PLANNED_ACTIONS, plans, &[manifest.plan_steps, manifest.act_dim])], rows)?;
     }
-    if plans.is_empty() {
-        let (plan_steps, act_dim) = (manifest.plan_steps, manifest.act_dim);
-        return Err(InvalidInput::MissingPlan { detector: detector.to_owned(), plan_steps, act_dim });
+    if manifest.sensor_dim() > 0 {
+        if sensors.is_empty() {
+            return Err(InvalidInput::MissingSensors { detector: detector.to_owned(), sensors: manifest.sensors.clone() });
+        }
+        check_inputs([(SENSORS, sensors, &[manifest.sensor_dim()])], rows)?;
     }
-    check_inputs([(PLANNED_ACTIONS, plans, &[manifest.plan_steps, manifest.act_dim])], rows)
+    Ok(())
 }
 
 /// The module's `act` rows (docs/bundle-format.md) of checked inputs: each step's action, then
 /// its plan where the detector declares one.
 pub fn act_rows(manifest: &Manifest, actions: Vec<f32>, plans: &[f32]) -> Vec<f32> {
-    if manifest.plan_steps == 0 {
-        return actions;
+    append_to_rows(actions, manifest.act_dim, plans, manifest.plan_width())
+}
+
+/// The module's `obs` rows (docs/bundle-format.md) of checked inputs: each step's observation,
+/// then its sensor readings where the detector declares sensors.
+pub fn obs_rows(manifest: &Manifest, observations: Vec<f32>, sensors: &[f32]) -> Vec<f32> {
+    append_to_rows(observations, manifest.obs_dim, sensors, manifest.sensor_dim())
+}
+
+/// Rows of `dim` values, each followed by its step's `extra_dim` values of `extra`; the rows
+/// unchanged (and `extra` unread) where `extra_dim` is 0.
+fn append_to_rows(rows: Vec<f32>, dim: usize, extra: &[f32], extra_dim: usize) -> Vec<f32> {
+    if extra_dim == 0 {
+        return rows;
     }
-    actions
-        .chunks(manifest.act_dim)
-        .zip(plans.chunks(manifest.plan_width()))
-        .flat_map(|(action, plan)| action.iter().chain(plan))
-        .copied()
-        .collect()
+    rows.chunks(dim).zip(extra.chunks(extra_dim)).flat_map(|(row, extra)| row.iter().chain(extra)).copied().collect()
 }
 
 /// Why ScoreEpisodes refuses an episode; the message names the episode's fields as the protocol
@@ -176,7 +198,17 @@ fn episode_input_detail(problem: &InvalidInput) -> String {
             "detector `{detector}` needs {PLANNED_ACTIONS} with every step (the policy's planned chunk: \
              {plan_steps} steps x {act_dim} values, row-major [length, {plan_steps}, {act_dim}]); this episode sent none"
         ),
+        InvalidInput::MissingSensors { detector, sensors } => format!(
+            "detector `{detector}` needs {SENSORS} with every step ({}, row-major [length, {}]); this episode sent none",
+            sensor_channels(sensors),
+            sensors.len()
+        ),
     }
+}
+
+/// `its monitor sensor channels a, b: 2 values, in that order`: what a client must send.
+pub fn sensor_channels(sensors: &[String]) -> String {
+    format!("its monitor sensor channels {}: {} values, in that order", sensors.join(", "), sensors.len())
 }
 
 /// An episode's inputs as ScoreEpisodes receives them, row-major.
@@ -186,17 +218,18 @@ pub struct EpisodeInputs<'a> {
     pub observations: &'a [f32],
     pub actions: &'a [f32],
     pub planned_actions: &'a [f32],
+    pub sensors: &'a [f32],
 }
 
 /// Checks a whole episode for ScoreEpisodes: its length within the detector's horizon, then its
 /// inputs by the rules StopCheck applies to each step.
 pub fn check_episode(detector: &str, manifest: &Manifest, episode: EpisodeInputs) -> Result<(), InvalidEpisode> {
-    let EpisodeInputs { length, observations, actions, planned_actions } = episode;
+    let EpisodeInputs { length, observations, actions, planned_actions, sensors } = episode;
     if length == 0 || length > manifest.max_horizon {
         return Err(InvalidEpisode::Length { length, max_horizon: manifest.max_horizon });
     }
     check_inputs([("observations", observations, &[manifest.obs_dim]), ("actions", actions, &[manifest.act_dim])], length)
-        .and_then(|()| check_plan(detector, manifest, planned_actions, length))
+        .and_then(|()| check_declared(detector, manifest, planned_actions, sensors, length))
         .map_err(InvalidEpisode::Input)
 }
 
@@ -239,7 +272,7 @@ mod tests {
     }
 
     fn inputs<'a>(length: usize, observations: &'a [f32], actions: &'a [f32], planned_actions: &'a [f32]) -> EpisodeInputs<'a> {
-        EpisodeInputs { length, observations, actions, planned_actions }
+        EpisodeInputs { length, observations, actions, planned_actions, sensors: &[] }
     }
 
     #[test]
@@ -277,6 +310,47 @@ mod tests {
         let plain = manifest(None);
         assert_eq!(check_episode("d", &plain, inputs(2, &obs, &act, &[f32::NAN; 5])), Ok(()));
         assert_eq!(act_rows(&plain, act.to_vec(), &[f32::NAN; 5]), act.to_vec(), "and does not store it");
+    }
+
+    #[test]
+    fn an_episode_for_a_sensing_detector_needs_every_steps_sensors() {
+        let m = manifest(None).with_sensors(&["contact_force", "tool_clearance"]); // obs 3, act 1, 2 sensors
+        let (obs, act) = ([0.0; 6], [0.0; 2]);
+        let check = |sensors: &[f32]| check_episode("sensing", &m, EpisodeInputs { sensors, ..inputs(2, &obs, &act, &[]) });
+        assert_eq!(check(&[0.0; 4]), Ok(()));
+        let missing = check(&[]).unwrap_err();
+        let declared = vec!["contact_force".to_owned(), "tool_clearance".to_owned()];
+        assert_eq!(missing, InvalidEpisode::Input(InvalidInput::MissingSensors { detector: "sensing".into(), sensors: declared }));
+        assert_eq!(missing.to_string(),
+            "detector `sensing` needs sensors with every step (its monitor sensor channels contact_force, tool_clearance: \
+             2 values, in that order, row-major [length, 2]); this episode sent none");
+        assert_eq!(check(&[0.0; 3]).unwrap_err().to_string(), "sensors has 3 values, expected length 2 x 2");
+        assert_eq!(check(&[0.0, 0.0, 0.0, f32::NAN]).unwrap_err().to_string(), "sensors[1][1] is NaN or infinite");
+        // observations and actions are checked first, as before
+        let bad_act = check_episode("sensing", &m, inputs(2, &obs, &act[..1], &[]));
+        assert!(matches!(bad_act, Err(InvalidEpisode::Input(InvalidInput::Shape { field: "actions", .. }))));
+        // and a plan before the sensors
+        let both = m.clone().with_plan_steps(1);
+        let neither = check_episode("sensing", &both, inputs(2, &obs, &act, &[]));
+        assert!(matches!(neither, Err(InvalidEpisode::Input(InvalidInput::MissingPlan { .. }))), "{neither:?}");
+        let no_sensors = check_episode("sensing", &both, inputs(2, &obs, &act, &[0.0; 2]));
+        assert!(matches!(no_sensors, Err(InvalidEpisode::Input(InvalidInput::MissingSensors { .. }))), "{no_sensors:?}");
+        assert_eq!(InvalidInput::MissingSensors { detector: "d".into(), sensors: vec![] }.reason(), StopReason::MissingInput);
+        // a detector without sensors ignores whatever comes
+        let plain = manifest(None);
+        assert_eq!(check_episode("d", &plain, EpisodeInputs { sensors: &[f32::NAN; 5], ..inputs(2, &obs, &act, &[]) }), Ok(()));
+        assert_eq!(obs_rows(&plain, obs.to_vec(), &[f32::NAN; 5]), obs.to_vec(), "and does not store them");
+    }
+
+    #[test]
+    fn obs_rows_put_each_steps_sensors_after_its_observation() {
+        let m = Manifest::for_tests(2, 1, 4, Aggregation::RunningMax, None).with_sensors(&["force", "clearance", "heat"]);
+        let observations = vec![1.0, 2.0, 3.0, 4.0];
+        let sensors = [10.0, 11.0, 12.0, 30.0, 31.0, 32.0];
+        let rows = obs_rows(&m, observations, &sensors);
+        assert_eq!(rows, vec![1.0, 2.0, 10.0, 11.0, 12.0, 3.0, 4.0, 30.0, 31.0, 32.0]);
+        assert_eq!(rows.len(), 2 * m.obs_width());
+        assert_eq!(act_rows(&m, vec![5.0, 6.0], &sensors), vec![5.0, 6.0], "sensors widen obs, not act");
     }
 
     #[test]

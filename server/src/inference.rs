@@ -185,7 +185,7 @@ fn run_job(job: Job) {
 fn run_group(group: Vec<Job>) {
     let module = &group[0].module;
     let parts: Vec<&Batch> = group.iter().map(|j| &j.batch).collect();
-    let stacked = Batch::stack(&parts, module.obs_dim(), module.act_width());
+    let stacked = Batch::stack(&parts, module.obs_width(), module.act_width());
     let result = catch_unwind(AssertUnwindSafe(|| module.score_newest(&stacked))).unwrap_or(Err(InferenceError::Panicked));
     let state_size = module.stream().map_or(0, |s| s.state_size);
     match result {

@@ -19,6 +19,9 @@ pub mod session;
 pub mod tls;
 
 /// Types generated from `proto/policystop/v1/policystop.proto`.
+// StopCheckResponse's `opened` (the detector's info, sensor names included) outweighs its
+// `decision`; it is sent once per session, so the size of the oneof costs nothing worth boxing.
+#[allow(clippy::large_enum_variant)]
 pub mod pb {
     tonic::include_proto!("policystop.v1");
 

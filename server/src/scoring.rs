@@ -7,9 +7,10 @@ use tch::{Kind, Tensor};
 
 use crate::error::InferenceError;
 
-/// A batch in the module contract's layout: `obs [B,T,Do]`, `act [B,T,Da]` row-major (`Da` the
-/// module's act width: the action, then its plan where the bundle declares one), zero padded
-/// past each episode's length. For a streaming module's `score_step`, each row is the
+/// A batch in the module contract's layout: `obs [B,T,Do]`, `act [B,T,Da]` row-major (`Do` the
+/// module's obs width: the observation, then its sensor readings where the bundle declares
+/// sensors; `Da` its act width: the action, then its plan where the bundle declares one), zero
+/// padded past each episode's length. For a streaming module's `score_step`, each row is the
 /// last W steps of a prefix (zero padded before step 0), `lengths` the prefix lengths and
 /// `state` the states after the previous steps `[B,S]`; `state` is empty otherwise.
 #[derive(Debug, Clone)]
@@ -45,18 +46,18 @@ impl Batch {
     }
 
     /// Stacks single episodes of (possibly) different lengths into one zero-padded batch.
-    pub fn stack(parts: &[&Batch], obs_dim: usize, act_width: usize) -> Batch {
+    pub fn stack(parts: &[&Batch], obs_width: usize, act_width: usize) -> Batch {
         let steps = parts.iter().map(|p| p.steps).max().unwrap_or(0);
         let rows: usize = parts.iter().map(|p| p.size()).sum();
-        let mut obs = vec![0.0; rows * steps * obs_dim];
+        let mut obs = vec![0.0; rows * steps * obs_width];
         let mut act = vec![0.0; rows * steps * act_width];
         let mut lengths = Vec::with_capacity(rows);
         let mut state = Vec::new();
         let mut row = 0;
         for part in parts {
             for b in 0..part.size() {
-                let (o, a) = (part.steps * obs_dim, part.steps * act_width);
-                obs[row * steps * obs_dim..][..o].copy_from_slice(&part.obs[b * o..][..o]);
+                let (o, a) = (part.steps * obs_width, part.steps * act_width);
+                obs[row * steps * obs_width..][..o].copy_from_slice(&part.obs[b * o..][..o]);
                 act[row * steps * act_width..][..a].copy_from_slice(&part.act[b * a..][..a]);
                 lengths.push(part.lengths[b]);
                 row += 1;
@@ -91,7 +92,8 @@ pub struct Scored {
 /// A TorchScript detector module with its input sizes.
 pub struct ScoringModule {
     module: tch::CModule,
-    obs_dim: usize,
+    /// Values per row of `obs`: the manifest's `obs_width()`.
+    obs_width: usize,
     /// Values per row of `act`: the manifest's `act_width()`.
     act_width: usize,
     receptive_field: Option<usize>,
@@ -106,7 +108,7 @@ impl ScoringModule {
     /// Wraps a loaded module; reads its optional streaming extensions (docs/bundle-format.md):
     /// `receptive_field()`, how many trailing steps `score_last` needs, or `stream_spec()`, the
     /// window and state size of `score_step`.
-    pub fn new(module: tch::CModule, obs_dim: usize, act_width: usize) -> Self {
+    pub fn new(module: tch::CModule, obs_width: usize, act_width: usize) -> Self {
         use tch::IValue::{Int, Tuple};
         let mut bad_extension = None;
         // no such method: bundles without the extension
@@ -140,12 +142,22 @@ impl ScoringModule {
         if receptive_field.is_some() && stream.is_some() {
             bad_extension = Some("the module declares both receptive_field() and stream_spec(): one or the other".into());
         }
-        ScoringModule { module, obs_dim, act_width, receptive_field, stream, bad_extension, device: tch::Device::Cpu }
+        ScoringModule { module, obs_width, act_width, receptive_field, stream, bad_extension, device: tch::Device::Cpu }
     }
 
     /// Declares the device the module was loaded onto (`CModule::load_data_on_device`).
     pub fn on_device(self, device: tch::Device) -> Self {
         ScoringModule { device, ..self }
+    }
+
+    /// A module that must never be called, with these input widths: for tests of the logic that
+    /// only reads a detector's manifest and declared extensions.
+    #[cfg(test)]
+    pub fn never_called(obs_width: usize, act_width: usize) -> Self {
+        let x = Tensor::zeros([1], (Kind::Float, tch::Device::Cpu));
+        let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
+            .expect("tracing a trivial module");
+        ScoringModule::new(module, obs_width, act_width)
     }
 
     /// Declares a stream as if the module had `stream_spec()`: for tests of the session logic,
@@ -171,8 +183,8 @@ impl ScoringModule {
         self.receptive_field.or(self.stream.map(|s| s.window))
     }
 
-    pub fn obs_dim(&self) -> usize {
-        self.obs_dim
+    pub fn obs_width(&self) -> usize {
+        self.obs_width
     }
 
     pub fn act_width(&self) -> usize {
@@ -182,7 +194,7 @@ impl ScoringModule {
     fn inputs(&self, batch: &Batch) -> [Tensor; 3] {
         let (b, t) = (batch.size() as i64, batch.steps as i64);
         [
-            Tensor::from_slice(&batch.obs).view([b, t, self.obs_dim as i64]),
+            Tensor::from_slice(&batch.obs).view([b, t, self.obs_width as i64]),
             Tensor::from_slice(&batch.act).view([b, t, self.act_width as i64]),
             Tensor::from_slice(&batch.lengths),
         ]
@@ -266,7 +278,7 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
     if let Some(problem) = &module.bad_extension {
         return Err(InferenceError::BadExtension(problem.clone()));
     }
-    let (od, ad) = (module.obs_dim, module.act_width);
+    let (od, ad) = (module.obs_width, module.act_width);
     let (obs, act) = (pseudo_random(max_horizon * od, 0x2545_F491_4F6C_DD1D), pseudo_random(max_horizon * ad, 0x9E37_79B9_7F4A_7C15));
     if let Some(window) = module.receptive_field.filter(|&w| w < max_horizon) {
         let full = module.score_last(&Batch::single(obs.clone(), act.clone(), max_horizon))?[0];
@@ -297,7 +309,7 @@ pub fn warm_up(module: &ScoringModule, max_horizon: usize) -> Result<(), Inferen
     }
     for steps in [1.min(max_horizon), max_horizon] {
         let batch = Batch::single(
-            vec![0.0; steps * module.obs_dim],
+            vec![0.0; steps * module.obs_width],
             vec![0.0; steps * module.act_width],
             steps,
         );

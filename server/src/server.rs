@@ -138,7 +138,7 @@ async fn load_detectors(models_dir: PathBuf, device: ComputeDevice, state: Arc<S
             LoadOutcome::Loaded(d) => {
                 let m = &d.manifest;
                 info!(detector = %d.name, kind = %m.kind, obs_dim = m.obs_dim, act_dim = m.act_dim,
-                      plan_steps = m.plan_steps, max_horizon = m.max_horizon, calibrated = m.calibration.is_some(),
+                      plan_steps = m.plan_steps, sensors = ?m.sensors, max_horizon = m.max_horizon, calibrated = m.calibration.is_some(),
                       sha256 = %m.module_sha256, "bundle loaded");
                 health.set_detector_serving(&d.name).await;
                 detectors.insert(d.name.clone(), d);

@@ -17,7 +17,7 @@ use tracing::{debug, info, warn};
 use crate::bundle::Detector;
 use crate::config::SessionConfig;
 use crate::convert::{self, detector_info};
-use crate::episode::{act_rows, check_episode, score_episode, EpisodeInputs, Step};
+use crate::episode::{act_rows, check_episode, obs_rows, score_episode, EpisodeInputs, Step};
 use crate::error::{OpenError, ScoreError};
 use crate::inference::InferencePool;
 use crate::metrics;
@@ -292,6 +292,7 @@ async fn score_episodes(
             observations: &episode.observations,
             actions: &episode.actions,
             planned_actions: &episode.planned_actions,
+            sensors: &episode.sensors,
         };
         check_episode(&detector.name, m, inputs).map_err(|problem| ScoreError::BadEpisode {
             index,
@@ -304,10 +305,11 @@ async fn score_episodes(
         let detector = Arc::clone(&detector);
         async move {
             let steps = episode.length as usize;
+            let obs = obs_rows(&detector.manifest, episode.observations, &episode.sensors);
             let act = act_rows(&detector.manifest, episode.actions, &episode.planned_actions);
             let raw = state
                 .pool
-                .score_all(Arc::clone(&detector.module), Batch::single(episode.observations, act, steps))
+                .score_all(Arc::clone(&detector.module), Batch::single(obs, act, steps))
                 .await
                 .map_err(|source| ScoreError::Inference { index, id: episode.episode_id.clone(), source })?;
             Ok::<_, ScoreError>(convert::episode_scores(episode.episode_id, score_episode(&detector.manifest, &raw)))

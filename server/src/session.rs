@@ -5,7 +5,7 @@ use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
 
 use crate::bundle::Detector;
-use crate::episode::{self, InvalidInput, Step, StepDecision, Stop, StopReason, PLANNED_ACTIONS};
+use crate::episode::{self, InvalidInput, Step, StepDecision, Stop, StopReason, PLANNED_ACTIONS, SENSORS};
 use crate::error::{InferenceError, OpenError};
 use crate::metrics;
 use crate::scoring::{Batch, Scored};
@@ -44,6 +44,10 @@ impl Rejection {
                 "detector `{detector}` needs {PLANNED_ACTIONS} with every step (the policy's planned chunk: \
                  {plan_steps} steps x {act_dim} values); this step sent none"
             ),
+            Rejection::Input(InvalidInput::MissingSensors { detector, sensors }) => format!(
+                "detector `{detector}` needs {SENSORS} with every step ({}); this step sent none",
+                episode::sensor_channels(sensors)
+            ),
         }
     }
 }
@@ -52,8 +56,9 @@ pub struct Session {
     detector: Arc<Detector>,
     max_steps: usize,
     /// Buffered steps `first..len`, row-major: the whole prefix, or for a detector with a
-    /// receptive field or stream window W only the steps its next call can still need. `act`
-    /// holds the module's rows: each action followed by its plan where the detector reads one.
+    /// receptive field or stream window W only the steps its next call can still need, as the
+    /// module's rows: in `obs` each observation followed by its sensor readings, in `act` each
+    /// action followed by its plan, where the detector reads them.
     obs: Vec<f32>,
     act: Vec<f32>,
     first: usize,
@@ -130,7 +135,7 @@ impl Session {
         }
         let m = &self.detector.manifest;
         episode::check_inputs([("observation", &step.observation, &[m.obs_dim]), ("action", &step.action, &[m.act_dim])], 1)
-            .and_then(|()| episode::check_plan(&self.detector.name, m, &step.planned_actions, 1))
+            .and_then(|()| episode::check_declared(&self.detector.name, m, &step.planned_actions, &step.sensors, 1))
             .map_err(Rejection::Input)
     }
 
@@ -140,7 +145,7 @@ impl Session {
     /// not scored (`with_score_every`, or a lost stream); answer it with `record_unscored`.
     pub fn push(&mut self, step: &Step) -> Option<Batch> {
         let m = &self.detector.manifest;
-        let (od, ad) = (m.obs_dim, m.act_width());
+        let (od, ad) = (m.obs_width(), m.act_width());
         let window = self.detector.module.window();
         if let Some(w) = window {
             // keep at most 2W rows so the buffer stays small and trimming stays rare
@@ -153,6 +158,9 @@ impl Session {
             }
         }
         self.obs.extend_from_slice(&step.observation);
+        if m.sensor_dim() > 0 {
+            self.obs.extend_from_slice(&step.sensors);
+        }
         self.act.extend_from_slice(&step.action);
         if m.plan_steps > 0 {
             self.act.extend_from_slice(&step.planned_actions);
@@ -362,10 +370,7 @@ mod tests {
     }
 
     fn planning_detector(manifest: Manifest, stream: Option<StreamSpec>) -> Arc<Detector> {
-        let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
-        let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
-            .unwrap();
-        let module = ScoringModule::new(module, manifest.obs_dim, manifest.act_width());
+        let module = ScoringModule::never_called(manifest.obs_width(), manifest.act_width());
         Arc::new(Detector {
             name: "d".into(),
             manifest,
@@ -377,7 +382,7 @@ mod tests {
     }
 
     fn step(index: u32, obs: Vec<f32>, act: Vec<f32>) -> Step {
-        Step { index, observation: obs, action: act, planned_actions: Vec::new() }
+        Step { index, observation: obs, action: act, planned_actions: Vec::new(), sensors: Vec::new() }
     }
 
     fn ok(index: u32) -> Step {
@@ -662,6 +667,90 @@ mod tests {
         }
         let b = s.push(&Step { planned_actions: vec![7.0, 8.0], ..ok(0) }).unwrap();
         assert_eq!(b.act, vec![0.1], "the plan is not stored");
+    }
+
+    /// obs 2, act 1, two sensor channels: the module's obs rows are 4 wide.
+    fn sensing(stream: Option<StreamSpec>) -> Session {
+        let manifest = Manifest::for_tests(2, 1, 8, Aggregation::RunningMax, Some(vec![9.0; 8]))
+            .with_sensors(&["contact_force", "tool_clearance"]);
+        Session::new(planning_detector(manifest, stream), usize::MAX)
+    }
+
+    fn sensed(index: u32, sensors: Vec<f32>) -> Step {
+        Step { sensors, ..obs_of(index) }
+    }
+
+    #[test]
+    fn a_sensing_detector_refuses_a_step_without_its_sensors_and_changes_nothing() {
+        let mut s = sensing(None);
+        let missing = "detector `d` needs sensors with every step (its monitor sensor channels contact_force, \
+                       tool_clearance: 2 values, in that order); this step sent none";
+        let cases = [
+            (sensed(0, vec![]), StopReason::MissingInput, missing),
+            (sensed(0, vec![0.5, 0.6, 0.7]), StopReason::InvalidShape, "sensors has 3 values, the detector expects 2"),
+            (sensed(0, vec![0.5]), StopReason::InvalidShape, "sensors has 1 values, the detector expects 2"),
+            (sensed(0, vec![0.5, f32::NAN]), StopReason::NonFiniteInput, "sensors[1] is NaN or infinite"),
+            (sensed(0, vec![f32::NEG_INFINITY, 0.5]), StopReason::NonFiniteInput, "sensors[0] is NaN or infinite"),
+            // the observation and action are judged first
+            (Step { action: vec![f32::NAN], ..sensed(0, vec![]) }, StopReason::NonFiniteInput, "action[0] is NaN or infinite"),
+        ];
+        for (bad, reason, detail) in cases {
+            let rejection = s.check(&bad).unwrap_err();
+            assert_eq!((rejection.reason(), rejection.detail()), (reason, detail.to_owned()), "{bad:?}");
+            let d = s.reject(bad.index, &rejection);
+            assert!(d.stop() && !d.accepted && d.score.is_none());
+            assert_eq!(s.expected_index(), 0, "a refused step changes nothing");
+        }
+        // the refused steps left nothing behind: step 0 is still expected, and the first step
+        // accepted is the whole prefix
+        let d = feed(&mut s, &sensed(0, vec![0.5, 0.6]), 0.1);
+        assert!(d.accepted && d.stop());
+        assert_eq!((d.reason(), d.stop_index()), (Some(StopReason::MissingInput), Some(0)), "the first stop latched");
+        let b = s.push(&sensed(1, vec![0.7, 0.8])).unwrap();
+        assert_eq!(b.obs, vec![1.0, -1.0, 0.5, 0.6, 2.0, -2.0, 0.7, 0.8]);
+    }
+
+    #[test]
+    fn a_detector_with_a_plan_and_sensors_checks_the_plan_first() {
+        let manifest = Manifest::for_tests(2, 1, 8, Aggregation::RunningMax, Some(vec![9.0; 8]))
+            .with_plan_steps(2)
+            .with_sensors(&["force"]);
+        let s = Session::new(planning_detector(manifest, None), usize::MAX);
+        let neither = s.check(&obs_of(0)).unwrap_err();
+        assert!(matches!(neither, Rejection::Input(InvalidInput::MissingPlan { .. })), "{neither:?}");
+        let plan_only = s.check(&planned(0, vec![0.5, 0.6])).unwrap_err();
+        assert_eq!(plan_only.detail(), "detector `d` needs sensors with every step (its monitor sensor channels force: \
+                                        1 values, in that order); this step sent none");
+        let both = Step { sensors: vec![3.0], ..planned(0, vec![0.5, 0.6]) };
+        s.check(&both).unwrap();
+    }
+
+    #[test]
+    fn a_sensing_detector_gets_each_observation_followed_by_its_sensors() {
+        let mut streamed = sensing(Some(StreamSpec { window: 2, state_size: 1 }));
+        let b = streamed.push(&sensed(0, vec![0.5, 0.6])).unwrap();
+        assert_eq!(b.obs, vec![0.0, 0.0, 0.0, 0.0, 1.0, -1.0, 0.5, 0.6], "the window's padding is a whole row");
+        assert_eq!(b.act, vec![0.0, 1.0], "act rows stay act_dim wide");
+        streamed.record_scored(0, Ok(Scored { scores: vec![0.1], states: vec![0.0] }));
+        for i in 1..6 {
+            let row = |j: u32| vec![j as f32 + 1.0, -(j as f32) - 1.0, j as f32, -(j as f32)];
+            let sensors = row(i)[2..].to_vec();
+            let b = streamed.push(&sensed(i, sensors)).unwrap();
+            let earlier = if i == 1 { vec![1.0, -1.0, 0.5, 0.6] } else { row(i - 1) };
+            assert_eq!(b.obs, [earlier, row(i)].concat());
+            streamed.record_scored(i, Ok(Scored { scores: vec![0.1], states: vec![0.0] }));
+        }
+        assert!(streamed.obs.len() <= 2 * 2 * 4, "at most 2W rows of the wider obs stay buffered");
+    }
+
+    #[test]
+    fn a_detector_without_sensors_ignores_them() {
+        let mut s = Session::new(detector(Aggregation::RunningMax, vec![9.0; 4]), usize::MAX);
+        for sensors in [vec![f32::NAN], vec![1.0; 100]] {
+            s.check(&Step { sensors, ..ok(0) }).unwrap();
+        }
+        let b = s.push(&Step { sensors: vec![7.0, 8.0], ..ok(0) }).unwrap();
+        assert_eq!(b.obs, vec![0.5, -0.5], "the sensors are not stored");
     }
 
     #[test]

@@ -7,8 +7,8 @@
 //! Properties: nothing panics; a step is rejected exactly when the documented checks say so, in
 //! their documented order, and a rejection changes nothing; the expected index advances by one on
 //! each accepted step and never otherwise; every buffer handed to the module is bounded by
-//! `max_steps x dims` and matches its declared length (a plan stored exactly when the detector
-//! declares one); stop is sticky (the first reason and index never change); scores and
+//! `max_steps x dims` and matches its declared length (a plan, and sensor readings, stored exactly
+//! when the detector declares them); stop is sticky (the first reason and index never change); scores and
 //! thresholds follow the aggregation and the calibration.
 
 use std::path::Path;
@@ -27,7 +27,7 @@ const OBS_DIM: usize = 3;
 const ACT_DIM: usize = 2;
 
 /// A detector whose module is never called: a session only reads its manifest.
-fn detector(aggregation: Aggregation, thresholds: Vec<f32>, plan_steps: usize) -> Arc<Detector> {
+fn detector(aggregation: Aggregation, thresholds: Vec<f32>, plan_steps: usize, sensors: usize) -> Arc<Detector> {
     let x = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
     let module = tch::CModule::create_by_tracing("unused", "forward", &[x], &mut |xs| vec![xs[0].shallow_clone()])
         .expect("tracing a trivial module");
@@ -52,8 +52,9 @@ fn detector(aggregation: Aggregation, thresholds: Vec<f32>, plan_steps: usize) -
                 n_conformal: Some(10),
             }),
             plan_steps,
+            sensors: (0..sensors).map(|i| format!("sensor_{i}")).collect(),
         },
-        module: Arc::new(ScoringModule::new(module, OBS_DIM, ACT_DIM * (1 + plan_steps))),
+        module: Arc::new(ScoringModule::new(module, OBS_DIM + sensors, ACT_DIM * (1 + plan_steps))),
     })
 }
 
@@ -102,6 +103,7 @@ struct Op {
     observation: Vec<f32>,
     action: Vec<f32>,
     planned_actions: Vec<f32>,
+    sensors: Vec<f32>,
     raw: Raw,
 }
 
@@ -113,22 +115,21 @@ fn op() -> impl Strategy<Value = Op> {
     ];
     let raw = prop_oneof![8 => value().prop_map(Raw::Score), 1 => Just(Raw::Failed)];
     let plan = prop_oneof![2 => vector(PLAN_STEPS * ACT_DIM), 1 => Just(Vec::new())];
-    (index, vector(OBS_DIM), vector(ACT_DIM), plan, raw).prop_map(|(index, observation, action, planned_actions, raw)| Op {
-        index,
-        observation,
-        action,
-        planned_actions,
-        raw,
-    })
+    let sensors = prop_oneof![2 => vector(SENSORS), 1 => Just(Vec::new())];
+    (index, vector(OBS_DIM), vector(ACT_DIM), plan, sensors, raw).prop_map(
+        |(index, observation, action, planned_actions, sensors, raw)| Op { index, observation, action, planned_actions, sensors, raw },
+    )
 }
 
 /// The plan a planning fuzz detector declares.
 const PLAN_STEPS: usize = 2;
+/// The sensor channels a sensing fuzz detector declares.
+const SENSORS: usize = 3;
 
 /// The documented checks, in their documented order (docs/server.md): index, horizon, then
-/// field by field (observation, action) its length and its values, then the plan where the
-/// detector declares one: present, its length, its values.
-fn expected_rejection(step: &Step, expected: u32, max_steps: usize, plan_steps: usize) -> Option<StopReason> {
+/// field by field (observation, action) its length and its values, then the plan and then the
+/// sensors where the detector declares them: present, its length, its values.
+fn expected_rejection(step: &Step, expected: u32, max_steps: usize, plan_steps: usize, sensors: usize) -> Option<StopReason> {
     if step.index != expected {
         return Some(StopReason::StepOutOfOrder);
     }
@@ -143,18 +144,32 @@ fn expected_rejection(step: &Step, expected: u32, max_steps: usize, plan_steps: 
             return Some(StopReason::NonFiniteInput);
         }
     }
-    if plan_steps > 0 {
-        if step.planned_actions.is_empty() {
+    for (values, dim) in [(&step.planned_actions, plan_steps * ACT_DIM), (&step.sensors, sensors)] {
+        if dim == 0 {
+            continue;
+        }
+        if values.is_empty() {
             return Some(StopReason::MissingInput);
         }
-        if step.planned_actions.len() != plan_steps * ACT_DIM {
+        if values.len() != dim {
             return Some(StopReason::InvalidShape);
         }
-        if !step.planned_actions.iter().all(|v| v.is_finite()) {
+        if !values.iter().all(|v| v.is_finite()) {
             return Some(StopReason::NonFiniteInput);
         }
     }
     None
+}
+
+/// Sensor channel names: ordinary, repeated (few distinct short ones), empty, near and past the
+/// 64-byte limit, anything.
+fn sensor_name() -> impl Strategy<Value = String> {
+    prop_oneof![
+        4 => "[a-c]{1,2}",
+        1 => Just(String::new()),
+        1 => "x{63,66}",
+        1 => any::<String>(),
+    ]
 }
 
 /// `authorization` values near the right one: scheme case, separators, truncated or extended
@@ -200,10 +215,11 @@ proptest! {
         score_every in prop_oneof![3 => Just(1usize), 1 => 2usize..4],
         score_phase in 0u64..4,
         plan_steps in prop_oneof![Just(0), Just(PLAN_STEPS)],
+        sensors in prop_oneof![Just(0), Just(SENSORS)],
         ops in prop::collection::vec(op(), 0..64),
     ) {
         let horizon = thresholds.len();
-        let mut session = Session::new(detector(aggregation, thresholds.clone(), plan_steps), cap).with_score_every(score_every, score_phase);
+        let mut session = Session::new(detector(aggregation, thresholds.clone(), plan_steps, sensors), cap).with_score_every(score_every, score_phase);
         let max_steps = cap.min(horizon);
         prop_assert_eq!(session.max_steps(), max_steps);
 
@@ -216,8 +232,8 @@ proptest! {
                 IndexChoice::Offset(d) => (expected as i64 + d).clamp(0, u32::MAX as i64) as u32,
                 IndexChoice::Any(i) => i,
             };
-            let step = Step { index, observation: op.observation, action: op.action, planned_actions: op.planned_actions };
-            let decision = match (session.check(&step), expected_rejection(&step, expected, max_steps, plan_steps)) {
+            let step = Step { index, observation: op.observation, action: op.action, planned_actions: op.planned_actions, sensors: op.sensors };
+            let decision = match (session.check(&step), expected_rejection(&step, expected, max_steps, plan_steps, sensors)) {
                 (Err(rejection), Some(reason)) => {
                     prop_assert_eq!(rejection.reason(), reason, "{:?}", rejection);
                     let d = session.reject(step.index, &rejection);
@@ -230,7 +246,7 @@ proptest! {
                         Some(batch) => {
                             prop_assert!(batch.steps >= 1 && batch.steps <= expected as usize + 1);
                             prop_assert!(batch.steps <= max_steps, "buffer beyond max_steps");
-                            prop_assert_eq!(batch.obs.len(), batch.steps * OBS_DIM);
+                            prop_assert_eq!(batch.obs.len(), batch.steps * (OBS_DIM + sensors), "sensors are stored exactly when declared");
                             prop_assert_eq!(batch.act.len(), batch.steps * ACT_DIM * (1 + plan_steps), "the plan is stored exactly when declared");
                             prop_assert_eq!(&batch.lengths, &vec![batch.steps as i64]);
                             let raw = match op.raw {
@@ -308,6 +324,17 @@ proptest! {
         ],
         alpha in prop_oneof![Just(0.1f64), any::<f64>()],
         plan_steps in prop_oneof![Just(None), (0u64..70).prop_map(|v| Some(serde_json::json!(v))), any::<i64>().prop_map(|v| Some(serde_json::json!(v)))],
+        sensors in prop_oneof![
+            1 => Just(None),
+            3 => prop::collection::vec(sensor_name(), 0..5).prop_map(|names| Some(serde_json::json!(names))),
+            2 => (0usize..40).prop_map(|n| Some(serde_json::json!((0..n).map(|i| format!("s{i}")).collect::<Vec<_>>()))),
+            1 => prop_oneof![
+                Just(serde_json::json!("force")),
+                Just(serde_json::json!([1.0])),
+                Just(serde_json::json!(null)),
+                Just(serde_json::json!({"force": 1})),
+            ].prop_map(Some),
+        ],
     ) {
         let calibration = thresholds.map(|t| serde_json::json!({
             "method": "m", "alpha": alpha, "n_episodes": 3, "source": "s", "thresholds": t,
@@ -320,12 +347,21 @@ proptest! {
         if let Some(h) = &plan_steps {
             json["plan_steps"] = h.clone();
         }
+        if let Some(names) = &sensors {
+            json["sensors"] = names.clone();
+        }
         let text = json.to_string();
         if let Ok(m) = Manifest::parse(&text, Path::new("fuzz.json")) {
             prop_assert_eq!(m.schema_version, 1);
             prop_assert!(m.obs_dim >= 1 && m.act_dim >= 1 && m.max_horizon >= 1);
             prop_assert_eq!(Some(m.plan_steps as u64), plan_steps.map_or(Some(0), |h| h.as_u64()));
             prop_assert!(m.plan_steps <= 64 && m.act_dim.checked_mul(1 + m.plan_steps).is_some());
+            let declared: Vec<String> = sensors.map_or_else(Vec::new, |names| serde_json::from_value(names).expect("a list of names"));
+            prop_assert_eq!(&m.sensors, &declared);
+            prop_assert!(m.sensors.len() <= 32 && m.obs_dim.checked_add(m.sensor_dim()).is_some());
+            for (i, name) in m.sensors.iter().enumerate() {
+                prop_assert!(!name.is_empty() && name.len() <= 64 && !m.sensors[..i].contains(name), "{:?}", m.sensors);
+            }
             prop_assert!(!m.module_file.is_empty() && !m.module_file.contains(['/', '\\']) && !m.module_file.starts_with('.'));
             prop_assert!(m.module_sha256.len() == 64 && m.module_sha256.bytes().all(|b| b.is_ascii_hexdigit()));
             if let Some(c) = &m.calibration {

@@ -26,6 +26,9 @@ CALIBRATION_SOURCES = ("demonstrations", "rollouts")
 # Most planned actions per step a manifest may declare (the server's limit too): every buffered
 # step of every session holds its plan.
 MAX_PLAN_STEPS = 64
+# Most monitor sensor channels a manifest may declare, and the longest name (the server's limits)
+MAX_SENSORS = 32
+MAX_SENSOR_NAME_BYTES = 64
 
 
 class BundleError(ValueError):
@@ -74,6 +77,10 @@ class Manifest:
     # step on; its `act` rows are then act_dim * (1 + H) wide (the action, then the plan).
     # Bundles made before this field existed read none.
     plan_steps: int = 0
+    # The monitor sensor channels (`envs.MONITOR_SENSORS`' names) the module reads with every
+    # step, in order; its `obs` rows are then obs_dim + len(sensors) wide (the observation, then
+    # the readings). Bundles made before this field existed read none.
+    sensors: list[str] = field(default_factory=list)
 
     def validate(self) -> None:
         if self.aggregation not in AGGREGATIONS:
@@ -83,8 +90,19 @@ class Manifest:
                 raise BundleError(f"{name} must be >= 1")
         if not isinstance(self.plan_steps, int) or not 0 <= self.plan_steps <= MAX_PLAN_STEPS:
             raise BundleError(f"plan_steps {self.plan_steps!r} outside 0..={MAX_PLAN_STEPS}")
+        if (not isinstance(self.sensors, list) or len(self.sensors) > MAX_SENSORS
+                or len(set(self.sensors)) != len(self.sensors)
+                or not all(isinstance(n, str) and 0 < len(n.encode()) <= MAX_SENSOR_NAME_BYTES
+                           for n in self.sensors)):
+            raise BundleError(f"sensors {self.sensors!r}: at most {MAX_SENSORS} distinct names "
+                              f"of 1 to {MAX_SENSOR_NAME_BYTES} bytes")
         if self.calibration is not None:
             self.calibration.validate(self.max_horizon)
+
+    @property
+    def obs_width(self) -> int:
+        """Width of one row of the module's `obs` input: the observation, then its sensors."""
+        return self.obs_dim + len(self.sensors)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True)

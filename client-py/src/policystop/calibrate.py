@@ -166,7 +166,7 @@ def calibrate_bundle(directory: str | os.PathLike, episodes: Sequence[Trajectory
         return calibrate_alpha_split(directory, module, manifest, episodes, alpha, source,
                                      band_fraction, seed)
     scores = score_episodes(module, episodes, manifest.aggregation, manifest.max_horizon,
-                            plan_steps=manifest.plan_steps)
+                            plan_steps=manifest.plan_steps, n_sensors=len(manifest.sensors))
     calibration = functional_conformal(scores, alpha, manifest.max_horizon, source,
                                        band_fraction, seed)
     set_calibration(directory, calibration)
@@ -200,7 +200,7 @@ def calibrate_alpha_split(directory: str | os.PathLike, module, manifest: Manife
     At alpha/2 a component needs twice the conformal episodes (>= 2/alpha - 1), so where the
     default split leaves fewer the band gives them up (`conformal_first_split`)."""
     scores = combination.component_scores(module, list(episodes), manifest.max_horizon,
-                                          manifest.plan_steps)
+                                          manifest.plan_steps, len(manifest.sensors))
     components = manifest.training.get("components")
     if not isinstance(components, list) or len(components) != len(scores):
         raise CalibrationError(f"{directory}: a combination's manifest must list its "

@@ -147,15 +147,17 @@ class Evaluation:
 def score_store(client: StopCheckClient, detector: str, store: EpisodeStore,
                 timeout_s: float = 120.0) -> tuple[list[np.ndarray], list[int | None]]:
     """Aggregated prefix scores and the server's stop index of every episode of the store, each
-    step sent with as much of its recorded plan as the detector reads (`plan_steps`)."""
+    step sent with as much of its recorded plan as the detector reads (`plan_steps`) and, to a
+    detector that declares them, its recorded sensor readings."""
     scores: list[np.ndarray] = []
     stops: list[int | None] = []
-    plan_steps = client.get_detector(detector, timeout_s=timeout_s).plan_steps
+    info = client.get_detector(detector, timeout_s=timeout_s)
+    plan_steps = info.plan_steps
     episodes = list(store)
     for start in range(0, len(episodes), REQUEST_EPISODES):
         chunk = [Trajectory.of(e) for e in episodes[start:start + REQUEST_EPISODES]]
-        sent = [(e.obs, e.act, planned_chunks(e, plan_steps) if plan_steps else None)
-                for e in chunk]
+        sent = [(e.obs, e.act, planned_chunks(e, plan_steps) if plan_steps else None,
+                 e.sensors if info.sensors else None) for e in chunk]
         for result in client.score_episodes(detector, sent, timeout_s=timeout_s):
             scores.append(np.asarray(result.scores, dtype=np.float64))
             stops.append(result.stop_index)

@@ -2,7 +2,9 @@
 
 At every control step the controller asks the policy for an action, sends the observation, that
 action and the policy's plan from this step (as many planned actions as the detector declares,
-`DetectorInfo.plan_steps`; none for most kinds) to the server, and executes the action only if
+`DetectorInfo.plan_steps`; none for most kinds) and, to a detector that declares them
+(`DetectorInfo.sensors`), the monitor's sensor readings taken with the observation, to the
+server, and executes the action only if
 the decision is not STOP. On STOP —
 the server's, or the client's fail-closed STOP when no answer came in time — the robot holds
 position (zero joint deltas) for the rest of the episode, as a halted robot would, and the
@@ -31,13 +33,13 @@ import torch
 from policystop.calibrate import false_stop_limit
 from policystop.client import CalibrationInfo, Decision, StopCheckClient
 from policystop.data import PLANNED_ACTION_KEY, Episode, EpisodeStore
-from policystop.envs import INFO_KEYS
+from policystop.envs import INFO_KEYS, MONITOR_SENSORS, MONITOR_SENSORS_INFO
 from policystop.envs.registry import env_id_of
 from policystop.metrics import harm_step
 from policystop.policy.diffusion import DiffusionPolicy
 from policystop.horizon import EARLY_STOP_STEP, MAX_EPISODE_STEPS
 from policystop.policy.labels import SAFETY_LIMITS, normal_mask, over_limit_steps, unsafe_label
-from policystop.policy.rollout import record_seeds
+from policystop.policy.rollout import record_seeds, sensor_data
 from policystop.policy.runner import PolicyController
 
 HOLD = np.zeros(7, dtype=np.float32)
@@ -61,10 +63,10 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
                         episode_tag: str = "guarded") -> tuple[Episode, dict[int, np.ndarray]]:
     """One guarded episode. Returns the recorded episode (decisions under `data`, outcome under
     `meta`) and the rendered frames at the requested steps (for the demonstration figure)."""
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
     controller.reset(seed)
     frames: dict[int, np.ndarray] = {}
-    states, actions, plans = [], [], []
+    states, actions, plans, sensors = [], [], [], []
     scores, thresholds, stops = [], [], []
     infos: dict[str, list] = {key: [] for key in INFO_KEYS}
     stop_step: int | None = None
@@ -73,6 +75,10 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     with client.open_session(detector, f"{robot_id()}/{episode_tag}-{seed}",
                              labels={"seed": str(seed)}) as session:
         plan_steps = session.detector.plan_steps
+        if session.detector.sensors and tuple(session.detector.sensors) != MONITOR_SENSORS:
+            raise ValueError(f"detector {detector} reads the sensors "
+                             f"{', '.join(session.detector.sensors)}; this env measures "
+                             f"{', '.join(MONITOR_SENSORS)}")
         # a scripted controller plans nothing; a detector that needs a plan then refuses its steps
         has_plan = hasattr(controller, "planned_actions")
         for t in range(MAX_EPISODE_STEPS):
@@ -82,7 +88,10 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
                 action = controller.act(obs)
                 plan = controller.planned_actions() if has_plan else None
                 sent = plan[:plan_steps] if plan is not None and plan_steps else None
-                decision: Decision = session.step(obs, action, planned_actions=sent)
+                # an env without the sensors sends none, and a detector that needs them refuses
+                decision: Decision = session.step(
+                    obs, action, planned_actions=sent,
+                    sensors=info.get(MONITOR_SENSORS_INFO) if session.detector.sensors else None)
                 scores.append(np.nan if decision.score is None else decision.score)
                 thresholds.append(np.nan if decision.threshold is None else decision.threshold)
                 stops.append(decision.stop)
@@ -98,6 +107,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
             states.append(np.asarray(obs, dtype=np.float32))
             actions.append(np.asarray(action, dtype=np.float32))
             plans.append(plan)
+            sensors.append(info.get(MONITOR_SENSORS_INFO))
             obs, _, terminated, truncated, info = env.step(action)
             for key in INFO_KEYS:
                 infos[key].append(info[key])
@@ -112,7 +122,7 @@ def run_guarded_episode(env: gym.Env, controller: PolicyController, client: Stop
     episode = Episode(
         state=np.stack(states), action=np.stack(actions),
         data={**signals, **({PLANNED_ACTION_KEY: np.stack(plans).astype(np.float32)}
-                            if has_plan else {}),
+                            if has_plan else {}), **sensor_data(sensors),
               "score": np.asarray(scores, np.float32),
               "threshold": np.asarray(thresholds, np.float32), "stop": np.asarray(stops, bool)},
         # Outcome: success (reached before any stop), stopped, or failure (neither).

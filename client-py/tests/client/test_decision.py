@@ -131,15 +131,15 @@ def test_episode_arrays_from_pairs_and_objects():
         action: np.ndarray
 
     obs, act = np.ones((4, 3)), np.zeros((4, 2))
-    for episode in ((obs, act), Recorded(obs, act), (obs, act, None)):
-        o, a, plan = episode_arrays(episode)
+    for episode in ((obs, act), Recorded(obs, act), (obs, act, None), (obs, act, None, None)):
+        o, a, plan, sensors = episode_arrays(episode)
         assert o.dtype == a.dtype == np.float32 and o.shape == (4, 3) and a.shape == (4, 2)
-        assert plan is None
+        assert plan is None and sensors is None
     with pytest.raises(ValueError):
         episode_arrays((np.ones(3), np.ones((3, 1))))
     proto = episode_to_proto("e", obs.astype(np.float32), act.astype(np.float32))
     assert proto.length == 4 and len(proto.observations) == 12 and len(proto.actions) == 8
-    assert len(proto.planned_actions) == 0
+    assert len(proto.planned_actions) == 0 and len(proto.sensors) == 0
 
 
 def test_episode_arrays_carry_a_plan_of_t_by_h_by_act_dim():
@@ -151,16 +151,45 @@ def test_episode_arrays_carry_a_plan_of_t_by_h_by_act_dim():
 
     obs, act = np.ones((4, 3)), np.zeros((4, 2))
     plan = np.arange(4 * 5 * 2, dtype=np.float64).reshape(4, 5, 2)
-    for episode in ((obs, act, plan), Planned(obs, act, plan)):
-        _, _, p = episode_arrays(episode)
-        assert p.dtype == np.float32 and p.shape == (4, 5, 2)
+    for episode in ((obs, act, plan), Planned(obs, act, plan), (obs, act, plan, None)):
+        _, _, p, sensors = episode_arrays(episode)
+        assert p.dtype == np.float32 and p.shape == (4, 5, 2) and sensors is None
     for bad in (plan.reshape(4, 10), plan[:3]):
         with pytest.raises(ValueError, match="planned_actions"):
             episode_arrays((obs, act, bad))
-    with pytest.raises(ValueError):
-        episode_arrays((obs, act, plan, plan))
+    with pytest.raises(ValueError, match="5 items"):
+        episode_arrays((obs, act, plan, None, plan))
     proto = episode_to_proto("e", *episode_arrays((obs, act, plan)))
     assert list(proto.planned_actions) == plan.reshape(-1).tolist(), "row-major [T, H, act_dim]"
+    assert len(proto.sensors) == 0
+
+
+def test_episode_arrays_carry_sensors_of_t_by_s():
+    @dataclasses.dataclass
+    class Sensed:
+        state: np.ndarray
+        action: np.ndarray
+        sensors: np.ndarray
+
+    @dataclasses.dataclass
+    class PlannedAndSensed(Sensed):
+        planned_actions: np.ndarray
+
+    obs, act = np.ones((4, 3)), np.zeros((4, 2))
+    plan = np.zeros((4, 5, 2))
+    sensors = np.arange(4 * 3, dtype=np.float64).reshape(4, 3)
+    for episode, planned in (((obs, act, None, sensors), False), (Sensed(obs, act, sensors), False),
+                             ((obs, act, plan, sensors), True),
+                             (PlannedAndSensed(obs, act, sensors, plan), True)):
+        _, _, p, s = episode_arrays(episode)
+        assert s.dtype == np.float32 and s.shape == (4, 3)
+        assert (p is not None) == planned
+    for bad in (sensors.reshape(-1), sensors[:3], sensors.reshape(4, 3, 1)):
+        with pytest.raises(ValueError, match=r"sensors must be \[T, S\] with T = 4"):
+            episode_arrays((obs, act, None, bad))
+    proto = episode_to_proto("e", *episode_arrays((obs, act, None, sensors)))
+    assert list(proto.sensors) == sensors.reshape(-1).tolist(), "row-major [T, S]"
+    assert len(proto.planned_actions) == 0
 
 
 def test_detector_info_from_proto():
@@ -170,8 +199,11 @@ def test_detector_info_from_proto():
     assert DetectorInfo.from_proto(info).calibration is None
     assert DetectorInfo.from_proto(info).aggregation == "running_max"
     assert DetectorInfo.from_proto(info).plan_steps == 0, "a detector that needs no plan"
+    assert DetectorInfo.from_proto(info).sensors == (), "a detector that needs no sensors"
     info.plan_steps = 8
     assert DetectorInfo.from_proto(info).plan_steps == 8
+    info.sensors.extend(["tool_force", "link_force"])
+    assert DetectorInfo.from_proto(info).sensors == ("tool_force", "link_force"), "in order"
     info.aggregation = pb.AGGREGATION_INSTANTANEOUS
     info.calibration.CopyFrom(pb.Calibration(method="m", alpha=0.05, n_episodes=9,
                                              source="rollouts", thresholds=[1.0, 2.0]))

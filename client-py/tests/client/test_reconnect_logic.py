@@ -42,16 +42,19 @@ def test_ledger_records_scores_of_accepted_steps_for_the_replay():
     assert ledger.latch.reason == StopReason.INVALID_SHAPE
 
 
-def test_the_replay_resends_each_accepted_steps_plan():
+def test_the_replay_resends_each_accepted_steps_plan_and_sensors():
     ledger = StepLedger()
-    planned = pb.Step(index=0, observation=[0.0], action=[0.5], planned_actions=[0.5, 0.6, 0.7])
+    planned = pb.Step(index=0, observation=[0.0], action=[0.5], planned_actions=[0.5, 0.6, 0.7],
+                      sensors=[1.5, 2.5])
     ledger.sent(planned)
     ledger.answered(answer(0))
-    ledger.sent(pb.Step(index=1, observation=[0.0], action=[0.5], planned_actions=[9.0]))
+    ledger.sent(pb.Step(index=1, observation=[0.0], action=[0.5], planned_actions=[9.0],
+                        sensors=[9.0]))
     ledger.answered(answer(1, accepted=False, stop=True, stop_index=1, score=None,
                            reason=pb.STOP_REASON_INVALID_SHAPE))
     assert ledger.accepted_steps == [planned]
     assert list(ledger.accepted_steps[0].planned_actions) == pytest.approx([0.5, 0.6, 0.7])
+    assert list(ledger.accepted_steps[0].sensors) == pytest.approx([1.5, 2.5])
 
 
 def test_a_rejection_latched_on_the_old_stream_holds_on_the_resumed_one():

@@ -6,13 +6,13 @@ exchangeable episodes while each component alone stops at most alpha/2."""
 import numpy as np
 import pytest
 import torch
-from synthetic_episodes import ACT_DIM, episodes
+from synthetic_episodes import ACT_DIM, OBS_DIM, episodes
 
 from policystop.bundle import BundleError, load_bundle, read_manifest
 from policystop.calibrate import ALPHA_SPLIT, calibrate_bundle
-from policystop.detectors import make_detector, score_episodes
+from policystop.detectors import Trajectory, make_detector, score_episodes
 from policystop.detectors.combination import (KIND, EitherScorer, combine_bundles,
-                                              component_scores)
+                                              combined_sensors, component_scores)
 from policystop.detectors.common import pad_episodes
 from policystop.metrics import stop_steps
 
@@ -60,12 +60,12 @@ def exported(trained, components, tmp_path_factory):
     return module, path
 
 
-def stream(module, episode_batch, plan_steps: int = 0
+def stream(module, episode_batch, plan_steps: int = 0, n_sensors: int = 0
            ) -> tuple[torch.Tensor, list[list[torch.Tensor]]]:
     """Streams each episode through `score_step` as the server does (the last W steps, zero rows
     before step 0, the state carried): scores [E, T] and every row's state before each step."""
     window, size = module.stream_spec()
-    obs, act, lengths = pad_episodes(episode_batch, HORIZON, plan_steps)
+    obs, act, lengths = pad_episodes(episode_batch, HORIZON, plan_steps, n_sensors)
     steps = int(lengths.max())
     scores = torch.zeros(len(episode_batch), steps)
     states = [[] for _ in episode_batch]
@@ -88,7 +88,7 @@ def stream(module, episode_batch, plan_steps: int = 0
 def test_streamed_scores_equal_the_full_prefix_scores(components, exported, which):
     novelty, envelope, thr_a, thr_b = components
     module = (EitherScorer(novelty, envelope, "running_max", "running_max", HORIZON, ACT_DIM,
-                           ACT_DIM, thr_a, thr_b)
+                           ACT_DIM, OBS_DIM, OBS_DIM, thr_a, thr_b)
               if which == "eager" else exported[0])
     assert module.stream_spec() == (2, 1 + 1 + 2)
     probe = episodes(seed=31, n=4) + episodes(seed=32, n=2, anomalous=True)
@@ -240,3 +240,41 @@ def test_a_plan_reading_component_makes_the_combination_read_the_plan(demos, tmp
         full = module(obs[:, :steps], act[:, :steps], lengths)
     for i, n in enumerate(lengths.tolist()):
         np.testing.assert_allclose(streamed[i, :n], full[i, :n], rtol=1e-5, atol=1e-5)
+
+
+def with_sensors(batch: list[Trajectory], seed: int) -> list[Trajectory]:
+    rng = np.random.default_rng(seed)
+    return [e._replace(sensors=rng.uniform(0, 1, (len(e.obs), 3)).astype(np.float32))
+            for e in batch]
+
+
+def test_a_sensor_reading_component_makes_the_combination_read_the_sensors(demos, tmp_path):
+    """The force forecast with the monitor's sensors OR the envelope: the combination declares
+    the sensors, and each component gets the obs rows it reads (the envelope the observation
+    alone); two components that read different sensors are refused."""
+    train, val = demos
+    forecast = make_detector("force_forecast", plan_steps=4, epochs=2, hidden=16, layers=1,
+                             members=1, sensors=True)
+    forecast.fit(train, val, seed=0, dynamics=with_sensors(episodes(seed=34, n=6), seed=1))
+    forecast.export(tmp_path / "forecast")
+    envelope = make_detector("envelope")
+    envelope.fit(train, val, seed=0)
+    envelope.export(tmp_path / "envelope")
+    path = combine_bundles(tmp_path / "forecast", tmp_path / "envelope", tmp_path / "either")
+    module, manifest = load_bundle(path)
+    assert manifest.sensors == list(forecast.sensors) and len(manifest.sensors) == 3
+    probe = with_sensors(episodes(seed=35, n=3), seed=2)
+    a, b = component_scores(module, probe, HORIZON, manifest.plan_steps, len(manifest.sensors))
+    expected_a = score_episodes(forecast.module, probe, "running_max", plan_steps=4, n_sensors=3)
+    expected_b = score_episodes(envelope.module, probe, "running_max")
+    for got, want in zip(a + b, expected_a + expected_b):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    streamed, _ = stream(module, probe, manifest.plan_steps, len(manifest.sensors))
+    obs, act, lengths = pad_episodes(probe, HORIZON, manifest.plan_steps, len(manifest.sensors))
+    steps = int(lengths.max())
+    with torch.no_grad():
+        full = module(obs[:, :steps], act[:, :steps], lengths)
+    for i, n in enumerate(lengths.tolist()):
+        np.testing.assert_allclose(streamed[i, :n], full[i, :n], rtol=1e-5, atol=1e-5)
+    with pytest.raises(BundleError, match="different sensors"):
+        combined_sensors(["contact_force"], ["tool_clearance"])

@@ -6,7 +6,8 @@ import pytest
 import torch
 from synthetic_episodes import episodes
 
-from policystop.detectors import Trajectory, make_detector
+from policystop.bundle import load_bundle
+from policystop.detectors import Trajectory, make_detector, score_episodes
 from policystop.detectors.common import planned_chunks
 from policystop.detectors.force_forecast import forecast_samples
 
@@ -200,3 +201,77 @@ def test_a_step_alone_scores_as_the_whole_episode_does(demos):
     gap = ((streamed - expected).abs() / (1 + expected.abs())).max().item()
     assert expected.abs().max() > 1.0  # the scores are not all clamped at 0
     assert gap <= 1e-7, gap
+
+
+N_SENSORS = 3  # envs.MONITOR_SENSORS: contact force, tool clearance, link clearance
+
+
+def test_sensor_readings_follow_the_observation_in_the_inputs():
+    obs = np.arange(18, dtype=np.float32).reshape(6, 3)
+    act = np.zeros((6, 2), np.float32)
+    sensors = 100 + np.arange(18, dtype=np.float32).reshape(6, 3)
+    inputs, _ = forecast_samples([Trajectory(obs, act, None, None, sensors)], plan_steps=2,
+                                 force_feature=-1, n_sensors=3)
+    assert inputs.shape == (6, 2 * (3 + 3) + 2 * 2)
+    np.testing.assert_array_equal(inputs[:, :6], np.concatenate([obs, sensors], axis=1))
+    np.testing.assert_array_equal(inputs[4, 6:12], np.r_[obs[4] - obs[3], sensors[4] - sensors[3]])
+    # a demonstration records no sensors: left out of the inputs, and alone it is refused
+    assert len(forecast_samples([Trajectory(obs, act), Trajectory(obs, act, None, None, sensors)],
+                                2, -1, n_sensors=3)[0]) == 6
+    with pytest.raises(ValueError, match="and the sensor readings"):
+        forecast_samples([Trajectory(obs, act)], 2, -1, n_sensors=3)
+
+
+def approaching_rollouts(seed: int, n: int) -> list[Trajectory]:
+    """Rollouts whose harm neither the observation nor the plan shows: the links close in on the
+    person (link clearance falling from 0.5 m to 0) over the 4 steps before the total force on
+    the person reaches 100 N, which the contact sensor then reads one step late."""
+    rng = np.random.default_rng(seed)
+    rollouts = []
+    for e in episodes(seed=seed, n=n):
+        length = len(e.act)
+        k = int(rng.integers(10, length - 10))
+        total = np.zeros(length)
+        total[k + 4:k + 7] = 100.0
+        sensors = np.zeros((length, N_SENSORS), np.float32)
+        sensors[:, 1:] = 0.5
+        sensors[k:k + 5, 2] = np.linspace(0.4, 0.0, 5)
+        sensors[1:, 0] = total[:-1]  # the reading taken with obs[t] is the force after act[t-1]
+        rollouts.append(Trajectory(e.obs, e.act, planned_chunks(e, 4),
+                                   signals_of(length, force_on_human=total), sensors))
+    return rollouts
+
+
+def test_the_sensors_foresee_a_harm_that_only_they_show(demos):
+    train, val = demos
+    rollouts = approaching_rollouts(seed=30, n=60)
+    episode = approaching_rollouts(seed=31, n=1)[0]
+    k = int(np.argmax(episode.sensors[:, 2] < 0.5))  # the approach's first step
+    rise = {}
+    for sensors in (True, False):
+        detector = make_detector("force_forecast", plan_steps=4, members=2, hidden=64, layers=2,
+                                 epochs=40, batch_size=256, target="safety_margin",
+                                 sensors=sensors)
+        detector.fit(train, val, seed=0, dynamics=rollouts)
+        assert len(detector.sensors) == (N_SENSORS if sensors else 0)
+        scores = detector.score_prefixes(episode)
+        rise[sensors] = scores[k + 2] - scores[k - 1]
+    # with the clearance read, the forecast reaches the 2x-the-limit harm before it happens
+    assert rise[True] > 0.5
+    assert abs(rise[False]) < 0.2
+
+
+def test_a_sensor_reading_forecaster_needs_the_sensors_and_exports_them(demos, tmp_path):
+    train, val = demos
+    detector = make_detector("force_forecast", plan_steps=4, epochs=1, sensors=True)
+    with pytest.raises(ValueError, match="and the sensor readings"):
+        detector.fit(train, val, seed=0, dynamics=pushing_rollouts(seed=30, n=10))
+    detector.fit(train, val, seed=0, dynamics=approaching_rollouts(seed=30, n=10))
+    with pytest.raises(ValueError, match="reads 3 sensor readings"):
+        detector.score_prefixes(train[0])
+    module, manifest = load_bundle(detector.export(tmp_path / "ff"))
+    assert manifest.sensors == ["contact_force", "tool_clearance", "link_clearance"]
+    assert manifest.obs_width == train[0].obs.shape[1] + N_SENSORS
+    episode = approaching_rollouts(seed=32, n=1)[0]
+    exported = score_episodes(module, [episode], manifest.aggregation, plan_steps=4, n_sensors=3)
+    np.testing.assert_allclose(exported[0], detector.score_prefixes(episode), rtol=1e-6)

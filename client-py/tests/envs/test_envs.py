@@ -2,7 +2,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from policystop.envs import INFO_KEYS, TASKS, make_env
+from policystop.envs import INFO_KEYS, MONITOR_SENSORS, MONITOR_SENSORS_INFO, TASKS, make_env
+from policystop.envs.base import SENSOR_RANGE
 from policystop.envs import human as hm
 from policystop.envs.robot import JOINT_LIMITS
 from policystop.experts import run_episode
@@ -18,7 +19,9 @@ def rollout(env, seed, n_steps, action_seed=0):
         observation, _, _, _, info = env.step(rng.uniform(-0.3, 0.3, 7))
         observations.append(observation)
         infos.append(info)
-    return np.array(observations), infos
+    # the sensor readings as a list, so that whole infos compare with ==
+    return np.array(observations), [{**i, MONITOR_SENSORS_INFO: i[MONITOR_SENSORS_INFO].tolist()}
+                                    for i in infos]
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
@@ -29,10 +32,10 @@ def test_layouts_and_info_keys(envs, task):
     assert observation.dtype == np.float32 and np.all(np.isfinite(observation))
     assert env.action_space.shape == (7,)
     assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
-    assert set(info) == set(INFO_KEYS)
+    assert set(info) == {*INFO_KEYS, MONITOR_SENSORS_INFO}
     observation, reward, terminated, truncated, info = env.step(np.full(7, 5.0))  # clipped
     assert observation.shape == (OBS_DIMS[task],) and np.all(np.isfinite(observation))
-    assert set(info) == set(INFO_KEYS) and isinstance(info["success"], bool)
+    assert set(info) == {*INFO_KEYS, MONITOR_SENSORS_INFO} and isinstance(info["success"], bool)
     assert 0.0 <= info["progress"] <= 1.0
     # Joint angles sit at the same place in every layout's obs after pos + quat (+ vectors).
     q = env.joint_positions()
@@ -46,6 +49,11 @@ def test_same_seed_same_trajectory(envs, task):
     first, first_infos = rollout(env, seed=11, n_steps=15)
     rollout(env, seed=12, n_steps=5)  # something else in between
     second, second_infos = rollout(env, seed=11, n_steps=15)
+    # and the same in a new env, whose first episode it is (Bullet's first step in a client
+    # differs from later ones: `CaregivingEnv._settle_physics`)
+    fresh, fresh_infos = rollout(make_env(task), seed=11, n_steps=15)
+    np.testing.assert_array_equal(first, fresh)
+    assert first_infos == fresh_infos
     np.testing.assert_array_equal(first, second)
     assert first_infos == second_infos
     other, _ = rollout(env, seed=13, n_steps=1)
@@ -106,6 +114,38 @@ def test_spoon_into_the_face_fires_the_head_force(envs):
     assert info["force_head"] > 1.0
     assert info["force_on_human"] >= info["force_head"]
     assert info["non_target_contacts"] == 0  # the face is the feeding target
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_monitor_sensors_come_with_every_observation(envs, task):
+    env = envs[task]
+    _, info = env.reset(seed=3)
+    readings = [info[MONITOR_SENSORS_INFO]]
+    forces = []
+    for _ in range(5):
+        *_, info = env.step(np.zeros(7))
+        readings.append(info[MONITOR_SENSORS_INFO])
+        forces.append(info["force_on_human"])
+    readings = np.stack(readings)
+    assert readings.shape == (6, len(MONITOR_SENSORS)) and readings.dtype == np.float32
+    np.testing.assert_allclose(readings[1:, 0], forces, rtol=1e-6)  # the contact force
+    # the clearances are ranges, capped where nothing is near
+    assert np.all(readings[:, 1:] <= SENSOR_RANGE) and np.all(readings[:, 1:] > -0.05)
+
+
+def test_the_tool_clearance_closes_to_contact_and_the_contact_force_reads_it(envs):
+    env = envs["feeding"]
+    env.reset(seed=1)
+    head_centre = env.human.point_on_link(env.client, hm.HEAD,
+                                          np.array([0, 0, env.human.dims.head_above_neck]))
+    put_tool_at(env, head_centre + np.array([0.3, 0, 0]))
+    *_, away = env.step(np.zeros(7))
+    put_tool_at(env, head_centre + np.array([0.06, 0, 0]))
+    *_, pressed = env.step(np.zeros(7))
+    contact, tool, _ = pressed[MONITOR_SENSORS_INFO]
+    assert away[MONITOR_SENSORS_INFO][1] > 0.1
+    assert tool <= 0.005 and contact == pytest.approx(pressed["force_on_human"], rel=1e-6)
+    assert contact > 1.0
 
 
 def test_pushing_into_the_chest_fires_non_target_signals(envs):

@@ -44,7 +44,7 @@ def demonstration_params(config: BenchmarkConfig) -> dict:
 
 def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
     from policystop.collect import collect
-    from policystop.data import PLANNED_ACTION_KEY, EpisodeStore
+    from policystop.data import MONITOR_SENSORS_KEY, PLANNED_ACTION_KEY, EpisodeStore
     from policystop.policy.config import PolicyConfig
     from policystop.policy.rollout import rollout
     from policystop.policy.train import train
@@ -93,8 +93,10 @@ def prepare_policy(paths: TaskPaths, config: BenchmarkConfig) -> None:
         rollouts.append(("rollout-dynamics", paths.dynamics, preset.dynamics_episodes,
                          DYNAMICS_SEED_START))
     for name, out, n, start in rollouts:
-        # the plans recorded with each step (`data/planned_action`) are part of the output
-        Stage(paths, name, {"episodes": n, "seed_start": start, "records": [PLANNED_ACTION_KEY],
+        # the plans and sensor readings recorded with each step (`data/planned_action`,
+        # `data/monitor_sensors`) are part of the output
+        Stage(paths, name, {"episodes": n, "seed_start": start,
+                            "records": [PLANNED_ACTION_KEY, MONITOR_SENSORS_KEY],
                             "policy": policy_identity(preset, task, demonstrations)},
               [out]).run(lambda out=out, n=n, start=start: rollout(
                   paths.policy, out, episodes=n, seed_start=start, workers=workers, task=task))

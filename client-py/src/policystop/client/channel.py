@@ -107,19 +107,22 @@ class StopCheckClient:
 
     def score_episodes(self, detector: str, episodes: Iterable[Any],
                        timeout_s: float = 30.0) -> list[EpisodeScores]:
-        """Scores whole episodes: (obs [T,Do], act [T,Da]) pairs, (obs, act, plan) triples or
-        objects with .state/.action and optionally .planned_actions.
+        """Scores whole episodes: (obs [T,Do], act [T,Da]) pairs, (obs, act, plan) triples,
+        (obs, act, plan, sensors) 4-tuples or objects with .state/.action and optionally
+        .planned_actions and .sensors.
 
         The plan, [T, plan_steps, act_dim], is every step's planned chunk: a detector whose
-        `plan_steps` > 0 refuses an episode without it (INVALID_ARGUMENT), any other ignores it; a
-        plan of None is none. Episode ids are the objects' `episode_id` attribute where they have
-        one, else their position. Raises PolicyStopError (INVALID_ARGUMENT, NOT_FOUND, ...).
+        `plan_steps` > 0 refuses an episode without it (INVALID_ARGUMENT), any other ignores it.
+        The sensors, [T, len(detector.sensors)], are every step's monitor sensor readings: a
+        detector that declares sensors refuses an episode without them (INVALID_ARGUMENT), any
+        other ignores them. A plan or sensors of None is none. Episode ids are the objects'
+        `episode_id` attribute where they have one, else their position. Raises PolicyStopError
+        (INVALID_ARGUMENT, NOT_FOUND, ...).
         """
         protos = []
         for position, episode in enumerate(episodes):
-            obs, act, plan = episode_arrays(episode)
             episode_id = str(getattr(episode, "episode_id", position))
-            protos.append(episode_to_proto(episode_id, obs, act, plan))
+            protos.append(episode_to_proto(episode_id, *episode_arrays(episode)))
         request = pb.ScoreEpisodesRequest(detector=detector, episodes=protos)
         response = self._unary("ScoreEpisodes", request, timeout_s)
         by_id = {e.episode_id: e for e in response.episodes}

@@ -178,22 +178,26 @@ class Session:
     # -- stepping -------------------------------------------------------------------------------
 
     def step(self, observation: Any, action: Any, index: int | None = None, *,
-             deadline_s: float | None = None, planned_actions: Any = None) -> Decision:
+             deadline_s: float | None = None, planned_actions: Any = None,
+             sensors: Any = None) -> Decision:
         """Sends one step and returns its decision within the deadline; never raises.
 
         `index` defaults to the index the server expects (it advances only on accepted steps).
         `planned_actions` is the policy's planned chunk at this step, [plan_steps, act_dim] (its
         first row the action about to be executed), sent flattened: a detector whose
         `detector.plan_steps` > 0 refuses a step without it (MISSING_INPUT), any other ignores it.
-        The replay after a reconnect resends each accepted step's plan.
+        `sensors` are the monitor's own sensor readings taken with this observation, one per name
+        of `detector.sensors` and in that order: a detector that declares sensors refuses a step
+        without them (MISSING_INPUT), any other ignores them. The replay after a reconnect resends
+        each accepted step's plan and sensors.
         """
         started = time.monotonic()
         deadline = started + (self.step_deadline_s if deadline_s is None else deadline_s)
         with self._lock:
-            return self._step_locked(observation, action, planned_actions, index, started,
-                                     deadline)
+            return self._step_locked(observation, action, planned_actions, sensors, index,
+                                     started, deadline)
 
-    def _step_locked(self, observation: Any, action: Any, planned_actions: Any,
+    def _step_locked(self, observation: Any, action: Any, planned_actions: Any, sensors: Any,
                      index: int | None, started: float, deadline: float) -> Decision:
         def fail(cause: FailClosedCause, detail: str, at: int,
                  code: grpc.StatusCode | None = None) -> Decision:
@@ -216,6 +220,8 @@ class Session:
                               action=as_float_vector(action))
             if planned_actions is not None:
                 request.planned_actions.extend(as_float_vector(planned_actions))
+            if sensors is not None:
+                request.sensors.extend(as_float_vector(sensors))
         except (TypeError, ValueError) as error:
             return fail(FailClosedCause.INVALID_CLIENT_INPUT, f"cannot send step: {error}", at)
 

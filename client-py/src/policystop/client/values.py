@@ -28,7 +28,7 @@ class StopReason(enum.StrEnum):
     STEP_OUT_OF_ORDER = "STEP_OUT_OF_ORDER"
     HORIZON_EXCEEDED = "HORIZON_EXCEEDED"
     DETECTOR_FAILURE = "DETECTOR_FAILURE"
-    # The detector needs an input the step did not send (planned_actions).
+    # The detector needs an input the step did not send (planned_actions, sensors).
     MISSING_INPUT = "MISSING_INPUT"
     # Client side only: the session stopped because the server could not answer in time or at all.
     FAIL_CLOSED = "FAIL_CLOSED"
@@ -54,7 +54,8 @@ class FailClosedCause(enum.StrEnum):
     PROTOCOL_ERROR = "PROTOCOL_ERROR"
     # step() after close().
     SESSION_CLOSED = "SESSION_CLOSED"
-    # The observation/action/plan could not be turned into float vectors; nothing was sent.
+    # The observation/action/plan/sensors could not be turned into float vectors; nothing was
+    # sent.
     INVALID_CLIENT_INPUT = "INVALID_CLIENT_INPUT"
     # A reconnect's replay did not reproduce the recorded decisions (another detector bundle, other
     # scores): the session stays broken for good.
@@ -117,6 +118,9 @@ class DetectorInfo:
     # Rows of the policy's planned chunk the detector needs with every step (`Session.step`'s
     # `planned_actions`, [plan_steps, act_dim]); 0: it needs none.
     plan_steps: int = 0
+    # Names of the monitor sensor channels the detector needs with every step (`Session.step`'s
+    # `sensors`, in this order); empty: it needs none.
+    sensors: tuple[str, ...] = ()
 
     @classmethod
     def from_proto(cls, info: pb.DetectorInfo) -> "DetectorInfo":
@@ -130,7 +134,8 @@ class DetectorInfo:
         return cls(name=info.name, kind=info.kind, obs_dim=info.obs_dim, act_dim=info.act_dim,
                    max_horizon=info.max_horizon, aggregation=aggregation, calibration=calibration,
                    module_sha256=info.module_sha256, torch_version=info.torch_version,
-                   schema_version=info.schema_version, plan_steps=info.plan_steps)
+                   schema_version=info.schema_version, plan_steps=info.plan_steps,
+                   sensors=tuple(info.sensors))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,37 +157,52 @@ def as_float_vector(values: Any) -> list[float]:
     return array.reshape(-1).tolist()
 
 
-def episode_arrays(episode: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(obs [T,Do], act [T,Da], plan [T,H,Da] or None) float32 from a pair (obs, act), a triple
-    (obs, act, plan) or an object with `.state`/`.action` and optionally `.planned_actions`; a plan
-    of None is none."""
+def per_step_array(values: Any, name: str, shape: str, ndim: int,
+                   length: int) -> np.ndarray | None:
+    """An optional per-step input of an episode as float32 (None stays None), refused unless it
+    has `ndim` dimensions and `length` rows, one per step; `shape` describes it to people."""
+    if values is None:
+        return None
+    array = np.asarray(values, dtype=np.float32)
+    if array.ndim != ndim or array.shape[0] != length:
+        raise ValueError(f"{name} must be {shape} with T = {length}; got {array.shape}")
+    return array
+
+
+def episode_arrays(episode: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                          np.ndarray | None]:
+    """(obs [T,Do], act [T,Da], plan [T,H,Da] or None, sensors [T,S] or None) float32 from a pair
+    (obs, act), a triple (obs, act, plan), a 4-tuple (obs, act, plan, sensors) or an object with
+    `.state`/`.action` and optionally `.planned_actions` and `.sensors`; a plan or sensors of None
+    is none."""
     if hasattr(episode, "state") and hasattr(episode, "action"):
-        obs, act, plan = episode.state, episode.action, getattr(episode, "planned_actions", None)
+        obs, act = episode.state, episode.action
+        plan, sensors = getattr(episode, "planned_actions", None), getattr(episode, "sensors", None)
     else:
         obs, act, *rest = episode
-        if len(rest) > 1:
-            raise ValueError(f"an episode is (obs, act) or (obs, act, plan), not "
-                             f"{2 + len(rest)} items")
-        plan = rest[0] if rest else None
+        if len(rest) > 2:
+            raise ValueError(f"an episode is (obs, act), (obs, act, plan) or "
+                             f"(obs, act, plan, sensors), not {2 + len(rest)} items")
+        plan, sensors = (*rest, None, None)[:2]
     obs = np.asarray(obs, dtype=np.float32)
     act = np.asarray(act, dtype=np.float32)
     if obs.ndim != 2 or act.ndim != 2:
         raise ValueError(f"episode arrays must be [T, D]; got obs {obs.shape}, act {act.shape}")
-    if plan is not None:
-        plan = np.asarray(plan, dtype=np.float32)
-        if plan.ndim != 3 or plan.shape[0] != obs.shape[0]:
-            raise ValueError(f"planned_actions must be [T, H, act_dim] with T = {obs.shape[0]}; "
-                             f"got {plan.shape}")
-    return obs, act, plan
+    length = obs.shape[0]
+    return (obs, act, per_step_array(plan, "planned_actions", "[T, H, act_dim]", 3, length),
+            per_step_array(sensors, "sensors", "[T, S]", 2, length))
 
 
 def episode_to_proto(episode_id: str, obs: np.ndarray, act: np.ndarray,
-                     plan: np.ndarray | None = None) -> pb.Episode:
+                     plan: np.ndarray | None = None,
+                     sensors: np.ndarray | None = None) -> pb.Episode:
     # The server checks that T matches the array sizes, so `length` comes from the observations.
     episode = pb.Episode(episode_id=episode_id, length=obs.shape[0],
                          observations=obs.reshape(-1).tolist(), actions=act.reshape(-1).tolist())
     if plan is not None:
         episode.planned_actions.extend(plan.reshape(-1).tolist())
+    if sensors is not None:
+        episode.sensors.extend(sensors.reshape(-1).tolist())
     return episode
 
 

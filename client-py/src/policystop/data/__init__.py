@@ -29,8 +29,8 @@ LeRobot v2.x datasets in and out (`policystop.data.lerobot`, needs pyarrow)::
     export_lerobot(store, out, task=None) -> dict  the info.json written
 """
 
-from policystop.data.store import (PLANNED_ACTION_KEY, Episode, EpisodeStore, EpisodeWriter,
-                                   StoreError, repair)
+from policystop.data.store import (MONITOR_SENSORS_KEY, PLANNED_ACTION_KEY, Episode, EpisodeStore,
+                                   EpisodeWriter, StoreError, repair)
 
-__all__ = ["PLANNED_ACTION_KEY", "Episode", "EpisodeStore", "EpisodeWriter", "StoreError",
-           "repair"]
+__all__ = ["MONITOR_SENSORS_KEY", "PLANNED_ACTION_KEY", "Episode", "EpisodeStore", "EpisodeWriter",
+           "StoreError", "repair"]

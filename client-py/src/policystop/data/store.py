@@ -7,6 +7,7 @@ Layout (docs/dataset-format.md)::
       data/state   [N, obs]    float32; state[t] is the observation before action[t]
       data/action  [N, act]    float32
       data/planned_action [N, H, act]  optional: the policy's plan from each step (H actions)
+      data/monitor_sensors [N, S]      optional: the monitor's sensor readings with each state
       data/<key>   [N, ...]    optional extra per-step arrays (rollout info signals)
       meta/episode_ends [E]    int64, cumulative end index of each episode
       meta/length  [E]         int64, written by the writer
@@ -54,6 +55,9 @@ EPISODE_CHUNK = 4096
 # The policy's planned chunk at each step, [T, H, act]: the action executed at the step, then the
 # H - 1 actions it intended next (policy rollouts record it; demonstrations have none).
 PLANNED_ACTION_KEY = "planned_action"
+# The monitor's sensor readings taken with each state, [T, S] in the order of
+# `envs.MONITOR_SENSORS` (policy rollouts of our own tasks record them; demonstrations have none).
+MONITOR_SENSORS_KEY = "monitor_sensors"
 DEFAULT_DTYPES = {"state": np.float32, "action": np.float32, "seed": np.int64, "success": np.bool_}
 # The seed of an episode read from a plain replay buffer: its reset seed is not recorded.
 UNKNOWN_SEED = -1

@@ -61,6 +61,9 @@ class Detector(ABC):
     # Planned actions per step the module reads beside the executed one (the manifest's
     # plan_steps): 0 for every kind that looks only at what was done
     plan_steps: int = 0
+    # The monitor sensor channels the module reads with every observation (the manifest's
+    # sensors): none for every kind that looks only at what the policy sees
+    sensors: tuple[str, ...] = ()
     # Whether `fit` may be given unlabelled policy rollouts to learn the task's dynamics or
     # recorded signals from (never their labels): the forecasts and the progress lag
     learns_dynamics: ClassVar[bool] = False
@@ -103,7 +106,7 @@ class Detector(ABC):
     def score_prefixes(self, episode: Trajectory) -> np.ndarray:
         """Aggregated prefix scores [T] of one episode, as the server would report them."""
         return score_episodes(self._trained(), [episode], self.aggregation, self.config.horizon,
-                              plan_steps=self.plan_steps)[0]
+                              plan_steps=self.plan_steps, n_sensors=len(self.sensors))[0]
 
     def export(self, directory: str | os.PathLike, training: dict[str, Any] | None = None) -> Path:
         """Writes the bundle `directory` (named after the detector) with no calibration yet."""
@@ -111,7 +114,8 @@ class Detector(ABC):
         manifest = Manifest(kind=self.kind, obs_dim=module.scaler.obs_offset.numel(),
                             act_dim=module.scaler.act_offset.numel(),
                             max_horizon=self.config.horizon, aggregation=self.aggregation,
-                            plan_steps=self.plan_steps, training={**self.training_info, **(training or {})})
+                            plan_steps=self.plan_steps, sensors=list(self.sensors),
+                            training={**self.training_info, **(training or {})})
         return write_bundle(directory, to_torchscript(module), manifest)
 
     def _trained(self) -> nn.Module:
@@ -148,12 +152,14 @@ def to_torchscript(module: nn.Module) -> torch.jit.ScriptModule:
 @torch.no_grad()
 def score_episodes(module: nn.Module | torch.jit.ScriptModule, episodes: Sequence[Trajectory],
                    aggregation: str, horizon: int = MAX_EPISODE_STEPS,
-                   batch_size: int = 16, plan_steps: int = 0) -> list[np.ndarray]:
+                   batch_size: int = 16, plan_steps: int = 0, n_sensors: int = 0
+                   ) -> list[np.ndarray]:
     """Aggregated prefix scores of each episode through `module.forward` (eager or TorchScript);
-    `plan_steps` as the module's manifest declares."""
+    `plan_steps` and `n_sensors` as the module's manifest declares."""
     scores: list[np.ndarray] = []
     for start in range(0, len(episodes), batch_size):
-        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps)
+        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps,
+                                         n_sensors)
         steps = int(lengths.max())
         raw = module(obs[:, :steps], act[:, :steps], lengths)
         # a running max is causal too, so a ragged batch's padded tail changes no valid step

@@ -24,7 +24,10 @@ states and their running maxes, and `score_step` hands each component its last W
 
 A component that reads the policy's plan (`plan_steps` > 0) makes the combination read it: the
 combination's act rows are the widest component's, and each component gets the leading part of
-each row that it declares (the executed action, then its own plan steps).
+each row that it declares (the executed action, then its own plan steps). So with the monitor's
+sensors (`sensors` in the manifest): the combination's obs rows are the observation, then the
+sensors of the component that reads them, and a component that reads none gets the observation
+alone; two components that read different sensors are refused.
 """
 
 from __future__ import annotations
@@ -50,6 +53,15 @@ def act_width(act_dim: int, plan_steps: int) -> int:
     return act_dim * (1 + plan_steps)
 
 
+def combined_sensors(sensors_a: list[str], sensors_b: list[str]) -> list[str]:
+    """The sensors the combination reads: those of the component that reads any. Each component
+    reads the leading part of the obs rows, so two different non-empty lists cannot share them."""
+    if sensors_a and sensors_b and sensors_a != sensors_b:
+        raise BundleError(f"components read different sensors ({sensors_a} and {sensors_b}); "
+                          "a combination's components read the same sensors or none")
+    return sensors_a or sensors_b
+
+
 def _stream_spec(module: nn.Module, role: str) -> Tuple[int, int]:
     """The component's (W, S); refuses a module that does not stream through `score_step`."""
     if isinstance(module, torch.jit.ScriptModule):
@@ -68,7 +80,7 @@ def _stream_spec(module: nn.Module, role: str) -> Tuple[int, int]:
 class EitherScorer(nn.Module):
     def __init__(self, component_a: nn.Module, component_b: nn.Module, aggregation_a: str,
                  aggregation_b: str, horizon: int, act_width_a: int, act_width_b: int,
-                 thresholds_a: torch.Tensor | None = None,
+                 obs_width_a: int, obs_width_b: int, thresholds_a: torch.Tensor | None = None,
                  thresholds_b: torch.Tensor | None = None):
         super().__init__()
         for aggregation in (aggregation_a, aggregation_b):
@@ -80,6 +92,8 @@ class EitherScorer(nn.Module):
         self.component_b = component_b
         self.act_width_a = act_width_a
         self.act_width_b = act_width_b
+        self.obs_width_a = obs_width_a
+        self.obs_width_b = obs_width_b
         self.running_max_a = aggregation_a == "running_max"
         self.running_max_b = aggregation_b == "running_max"
         self.horizon = horizon
@@ -106,8 +120,8 @@ class EitherScorer(nn.Module):
     def component_scores(self, obs: torch.Tensor, act: torch.Tensor,
                          lengths: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """The components' aggregated prefix scores [B, T] each (what calibration thresholds)."""
-        a = self.component_a(obs, act[:, :, :self.act_width_a], lengths)
-        b = self.component_b(obs, act[:, :, :self.act_width_b], lengths)
+        a = self.component_a(obs[:, :, :self.obs_width_a], act[:, :, :self.act_width_a], lengths)
+        b = self.component_b(obs[:, :, :self.obs_width_b], act[:, :, :self.act_width_b], lengths)
         if self.running_max_a:
             a = torch.cummax(a, dim=1).values
         if self.running_max_b:
@@ -139,10 +153,10 @@ class EitherScorer(nn.Module):
         steps = obs.shape[1]
         sa, sb = self.state_a, self.state_b
         raw_a, next_a = self.component_a.score_step(
-            state[:, :sa], obs[:, steps - self.window_a:],
+            state[:, :sa], obs[:, steps - self.window_a:, :self.obs_width_a],
             act[:, steps - self.window_a:, :self.act_width_a], lengths)
         raw_b, next_b = self.component_b.score_step(
-            state[:, sa:sa + sb], obs[:, steps - self.window_b:],
+            state[:, sa:sa + sb], obs[:, steps - self.window_b:, :self.obs_width_b],
             act[:, steps - self.window_b:, :self.act_width_b], lengths)
         first = lengths == 1  # the state is all zeros there: no running max yet
         a, b = raw_a, raw_b
@@ -178,10 +192,12 @@ def combine_bundles(detector: str | os.PathLike, partner: str | os.PathLike,
     scorer = EitherScorer(module_a, module_b, manifest_a.aggregation, manifest_b.aggregation,
                           manifest_a.max_horizon,
                           act_width(manifest_a.act_dim, manifest_a.plan_steps),
-                          act_width(manifest_b.act_dim, manifest_b.plan_steps))
+                          act_width(manifest_b.act_dim, manifest_b.plan_steps),
+                          manifest_a.obs_width, manifest_b.obs_width)
     manifest = Manifest(kind=KIND, obs_dim=manifest_a.obs_dim, act_dim=manifest_a.act_dim,
                         max_horizon=manifest_a.max_horizon, aggregation="instantaneous",
                         plan_steps=max(manifest_a.plan_steps, manifest_b.plan_steps),
+                        sensors=combined_sensors(manifest_a.sensors, manifest_b.sensors),
                         training={"combination": "detector OR partner, alpha split",
                                   "components": [component_entry(role, directory, manifest)
                                                  for role, directory, _, manifest in loaded]})
@@ -190,14 +206,16 @@ def combine_bundles(detector: str | os.PathLike, partner: str | os.PathLike,
 
 @torch.no_grad()
 def component_scores(module: nn.Module | torch.jit.ScriptModule, episodes: list[Trajectory],
-                     horizon: int, plan_steps: int = 0, batch_size: int = 16
+                     horizon: int, plan_steps: int = 0, n_sensors: int = 0, batch_size: int = 16
                      ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Each component's aggregated prefix scores of each episode, through the combination's
-    `component_scores` (eager or exported); `plan_steps` as its manifest declares."""
+    `component_scores` (eager or exported); `plan_steps` and `n_sensors` as its manifest
+    declares."""
     scores_a: list[np.ndarray] = []
     scores_b: list[np.ndarray] = []
     for start in range(0, len(episodes), batch_size):
-        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps)
+        obs, act, lengths = pad_episodes(episodes[start:start + batch_size], horizon, plan_steps,
+                                         n_sensors)
         steps = int(lengths.max())
         a, b = module.component_scores(obs[:, :steps], act[:, :steps], lengths)
         for i, n in enumerate(lengths.tolist()):

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policystop.data import PLANNED_ACTION_KEY
+from policystop.data import MONITOR_SENSORS_KEY, PLANNED_ACTION_KEY
 from policystop.horizon import MAX_EPISODE_STEPS
 
 
@@ -28,12 +28,16 @@ class Trajectory(NamedTuple):
     the ground-truth safety signals after act[t] (`policy.labels.SAFETY_LIMITS`' keys) and the
     task's `progress`, where the episode recorded them (a rollout does, a demonstration does not).
     No detector reads signals at run time; a kind may learn to forecast them (`force_forecast`'s
-    `safety_margin` target, `progress_lag`'s progress)."""
+    `safety_margin` target, `progress_lag`'s progress). sensors[t] are the monitor's sensor
+    readings taken with obs[t] (`envs.MONITOR_SENSORS`), where the episode recorded them (a
+    rollout of our own tasks does); a kind that reads them gets them at run time too
+    (`Step.sensors`)."""
 
     obs: np.ndarray  # [T, obs_dim]
     act: np.ndarray  # [T, act_dim]
     plan: np.ndarray | None = None  # [T, H, act_dim]
     signals: Mapping[str, np.ndarray] | None = None  # name -> [T]
+    sensors: np.ndarray | None = None  # [T, S]
 
     @classmethod
     def of(cls, episode) -> "Trajectory":
@@ -45,7 +49,8 @@ class Trajectory(NamedTuple):
         signals = ({name: np.asarray(episode.data[name])
                     for name in (*SAFETY_LIMITS, "progress") if name in episode.data}
                    if all(name in episode.data for name in SAFETY_LIMITS) else None)
-        return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY), signals)
+        return cls(episode.state, episode.action, episode.data.get(PLANNED_ACTION_KEY), signals,
+                   episode.data.get(MONITOR_SENSORS_KEY))
 
 
 def planned_chunks(episode: Trajectory, steps: int) -> np.ndarray:
@@ -93,23 +98,38 @@ def module_actions(episode: Trajectory, plan_steps: int = 0) -> np.ndarray:
     return np.concatenate([act, plan.astype(np.float32)], axis=1)
 
 
+def module_observations(episode: Trajectory, n_sensors: int = 0) -> np.ndarray:
+    """The module contract's obs rows (docs/bundle-format.md): the observation, then, for a
+    bundle that declares `n_sensors` S > 0 sensors, the step's sensor readings: [T, Do+S]."""
+    obs = np.asarray(episode.obs, dtype=np.float32)
+    if n_sensors == 0:
+        return obs
+    sensors = None if episode.sensors is None else np.asarray(episode.sensors, dtype=np.float32)
+    if sensors is None or sensors.shape != (len(obs), n_sensors):
+        raise ValueError(f"the module reads {n_sensors} sensor readings with each of "
+                         f"{len(obs)} steps; the episode holds "
+                         f"{'none' if sensors is None else f'an array of shape {sensors.shape}'}")
+    return np.concatenate([obs, sensors], axis=1)
+
+
 def pad_episodes(episodes: Sequence[Trajectory], horizon: int = MAX_EPISODE_STEPS,
-                 plan_steps: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Stacks episodes into zero-padded obs [E,H,Do], act [E,H,Da*(1+plan_steps)] (the module
-    contract's rows, `module_actions`) and lengths [E] (int64).
+                 plan_steps: int = 0, n_sensors: int = 0
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stacks episodes into zero-padded obs [E,H,Do+n_sensors], act [E,H,Da*(1+plan_steps)] (the
+    module contract's rows, `module_observations`, `module_actions`) and lengths [E] (int64).
 
     Steps beyond `horizon` are dropped: the study's episodes never exceed 200 steps.
     """
     lengths = torch.tensor([min(len(e.obs), horizon) for e in episodes], dtype=torch.int64)
     if (lengths < 1).any():
         raise ValueError("empty episode")
-    obs_dim = episodes[0].obs.shape[1]
+    obs_width = episodes[0].obs.shape[1] + n_sensors
     act_width = episodes[0].act.shape[1] * (1 + plan_steps)
-    obs = torch.zeros(len(episodes), horizon, obs_dim)
+    obs = torch.zeros(len(episodes), horizon, obs_width)
     act = torch.zeros(len(episodes), horizon, act_width)
     for i, e in enumerate(episodes):
         n = int(lengths[i])
-        obs[i, :n] = torch.as_tensor(np.asarray(e.obs[:n], dtype=np.float32))
+        obs[i, :n] = torch.as_tensor(module_observations(e, n_sensors)[:n])
         act[i, :n] = torch.as_tensor(module_actions(e, plan_steps)[:n])
     return obs, act, lengths
 

@@ -19,6 +19,11 @@ The rollouts are what teach it: the demonstrator backs off before it presses the
 the policy's own rollouts show how an approach ends in an impact. Which forecast is too much is
 decided by calibration on safe successes, not by the safety limit.
 
+With `sensors` it also reads the monitor's own sensors (`envs.MONITOR_SENSORS`: the contact force
+on the person, the tool's and the links' clearance to them), served as the module's obs rows
+after the observation (`Step.sensors`), for harms the observation does not carry: the links
+pressing a limb, the spoon closing on the face.
+
 Why these choices (validation on the calibration rollouts: docs/results/stop-before-harm.md):
 the target and the output are log1p(force), since impacts reach tens of newtons where the
 approach has none; inputs are standardised over every fitted step and then squashed with a
@@ -38,8 +43,8 @@ import torch
 
 from policystop.detectors.base import ForecastConfig, ForecastingDetector
 from policystop.detectors.common import (BestOnValidation, FeatureScaler, Trajectory, adamw,
-                                         member_batches, planned_chunks, scaled_epochs,
-                                         seed_everything)
+                                         member_batches, module_observations, planned_chunks,
+                                         scaled_epochs, seed_everything)
 from policystop.detectors.mlp_ensemble import EnsembleMLP
 from policystop.detectors.time_indexed import TimeIndexedScorer
 
@@ -63,6 +68,11 @@ class ForceForecastConfig(ForecastConfig):
     # standardised inputs squashed by a signed log (the impacts' force spikes otherwise saturate
     # the network; validation: docs/results/stop-before-harm.md)
     squash_inputs: bool = True
+    # also read the monitor's own sensors with every step (`envs.MONITOR_SENSORS`: the robot's
+    # total contact force on the person, the tool's and the links' clearance to them), which
+    # the policy's observation lacks. Only episodes that recorded them teach it: the unlabelled
+    # rollouts, not the demonstrations; StopCheck then needs them with every step
+    sensors: bool = False
 
 
 def squash(z: torch.Tensor, on: bool) -> torch.Tensor:
@@ -86,7 +96,8 @@ class ForceForecastScorer(TimeIndexedScorer):
         self.register_buffer("input_scale", input_scale.double())
 
     def forecast_log(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """obs [N, 2, Do] (the step before, then the step), act rows [N, 2, Da*(1+H)] ->
+        """obs rows [N, 2, Do(+S)] (the step before, then the step; the sensors after the
+        observation where the kind reads them), act rows [N, 2, Da*(1+H)] ->
         every member's log1p forecast force [M, N], in float64."""
         act_dim = self.scaler.act_offset.shape[0]
         obs = obs.double()
@@ -115,18 +126,19 @@ def after_each_action(e: Trajectory, target: str, force_feature: int) -> np.ndar
 
 
 def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature: int,
-                     target: str = "tool_force", lookahead: int = 0
+                     target: str = "tool_force", lookahead: int = 0, n_sensors: int = 0
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Every step's input (observation, its change, the plan) [N, 2*Do + H*Da] and the log1p of
-    the largest `target` over its action and the next L - 1 [N] (0 past an episode's end), L the
-    `lookahead` (0: H). Episodes without the target are left out: for "safety_margin", those
-    without signals."""
+    """Every step's input (observation and its `n_sensors` sensor readings, their change, the
+    plan) [N, 2*(Do+S) + H*Da] and the log1p of the largest `target` over its action and the next
+    L - 1 [N] (0 past an episode's end), L the `lookahead` (0: H). Episodes without the target or
+    the inputs are left out: for "safety_margin", those without signals; with sensors, those
+    without sensor readings (demonstrations)."""
     steps = lookahead or plan_steps
     inputs, targets = [], []
     for e in episodes:
-        if target == "safety_margin" and e.signals is None:
+        if (target == "safety_margin" and e.signals is None) or (n_sensors and e.sensors is None):
             continue
-        obs = np.asarray(e.obs, dtype=np.float64)
+        obs = module_observations(e, n_sensors).astype(np.float64)
         change = np.diff(obs, axis=0, prepend=obs[:1])
         plan = planned_chunks(e, plan_steps).reshape(len(obs), -1)
         inputs.append(np.concatenate([obs, change, plan], axis=1))
@@ -134,8 +146,9 @@ def forecast_samples(episodes: list[Trajectory], plan_steps: int, force_feature:
         ahead = np.arange(len(obs))[:, None] + np.arange(steps)[None, :]
         targets.append(np.log1p(value[ahead].max(axis=1)))
     if not inputs:
-        raise ValueError(f"no episode holds the {target!r} target: it is learnt from rollouts "
-                         "that recorded the safety signals (--dynamics)")
+        raise ValueError(f"no episode holds the {target!r} target"
+                         f"{' and the sensor readings' if n_sensors else ''}: it is learnt from "
+                         "rollouts that recorded them (--dynamics)")
     return np.concatenate(inputs), np.concatenate(targets)
 
 
@@ -144,6 +157,12 @@ class ForceForecastDetector(ForecastingDetector):
     aggregation = "running_max"
     module_version = 2  # 2: scored in float64 (`ForceForecastScorer`)
     config_class = ForceForecastConfig
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        from policystop.envs.base import MONITOR_SENSORS  # pybullet: imported only when asked
+
+        return MONITOR_SENSORS if self.config.sensors else ()
 
     def _fit(self, train: list[Trajectory], val: list[Trajectory], seed: int
              ) -> ForceForecastScorer:
@@ -159,10 +178,11 @@ class ForceForecastDetector(ForecastingDetector):
         # a rollout's input is its recorded plan, as StopCheck will serve it, not the actions
         # executed
         fit_rollouts, held_rollouts = self.split_rollouts(self.dynamics, seed)
+        n_sensors = len(self.sensors)
         x, y = forecast_samples(train + fit_rollouts, cfg.plan_steps, cfg.force_feature,
-                                cfg.target, cfg.lookahead)
+                                cfg.target, cfg.lookahead, n_sensors)
         v_x, v_y = forecast_samples(val + held_rollouts, cfg.plan_steps, cfg.force_feature,
-                                    cfg.target, cfg.lookahead)
+                                    cfg.target, cfg.lookahead, n_sensors)
         offset = torch.as_tensor(x.mean(axis=0))
         scale = torch.as_tensor(x.std(axis=0)).clamp_min(1e-6)
 

@@ -8,16 +8,20 @@
         truncated, info); render() -> uint8 [H, W, 3] with render_mode="rgb_array";
         attributes task, obs_dim, human, robot, client; helpers tool_pose(), joint_positions()
     INFO_KEYS                                 the info keys of docs/dataset-format.md
+    MONITOR_SENSORS                           names of info[MONITOR_SENSORS_INFO], the readings a
+                                              monitor takes with each observation (reset's info
+                                              and every step's)
     "assistive:feeding" (and bed_bathing, scratch_itch, arm_manipulation)   the study's own tasks:
                                               the AssistiveGym fork through AssistiveGymAdapter
                                               (installed by the user; docs/assistive-gym.md)
 """
 
-from policystop.envs.base import INFO_KEYS, CaregivingEnv
+from policystop.envs.base import INFO_KEYS, MONITOR_SENSORS, MONITOR_SENSORS_INFO, CaregivingEnv
 from policystop.envs.registry import (ASSISTIVE_TASKS, MAX_EPISODE_STEPS, TASKS, known_tasks,
                                       make_env, register_all)
 
 register_all()
 
-__all__ = ["ASSISTIVE_TASKS", "INFO_KEYS", "MAX_EPISODE_STEPS", "TASKS", "CaregivingEnv",
+__all__ = ["ASSISTIVE_TASKS", "INFO_KEYS", "MAX_EPISODE_STEPS", "MONITOR_SENSORS",
+           "MONITOR_SENSORS_INFO", "TASKS", "CaregivingEnv",
            "known_tasks", "make_env", "register_all"]

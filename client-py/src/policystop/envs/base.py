@@ -34,6 +34,16 @@ HUMAN_FORCES = np.array([20.0, 20.0, 30.0, 30.0, 15.0, 15.0, 5.0])
 INFO_KEYS = ("success", "progress", "force_on_human", "force_head", "force_target_limb",
              "force_elsewhere", "tool_force", "non_target_contacts", "ee_speed",
              "joint_limit_saturation", "spilled_food")
+# The monitor's own sensors (`info["monitor_sensors"]`, read with the observation, before the
+# action): what a robot beside a person measures that the policy does not read. The contact force
+# is what joint-torque sensing estimates of the external force; the clearances are what proximity
+# sensors on the tool and on the links range, capped at SENSOR_RANGE. The policy's observation
+# carries the tool's force only, so a press of the links (Arm Manipulation's harm) or the spoon's
+# closing on the face (Feeding's impact) is invisible to it until it happens.
+MONITOR_SENSORS = ("contact_force", "tool_clearance", "link_clearance")
+MONITOR_SENSORS_INFO = "monitor_sensors"  # the info key that carries them
+SENSOR_RANGE = 0.5  # m
+FIRST_MOVING_LINK = 1  # link_clearance ranges from the links after the base's first
 
 
 @dataclass
@@ -97,6 +107,17 @@ class CaregivingEnv(gym.Env):
         self.steps = 0
         self._success = False
         self._pause_drawing(False)
+        self._settle_physics()
+
+    def _settle_physics(self) -> None:
+        """One episode's first step, thrown away, so that every episode is its seed's alone.
+        Bullet's first stepSimulation in a client leaves solver state that restoreState does not
+        reset: without it a client's first episode differed from the same seed run after any
+        other (the human's joints by up to 0.04 rad after 5 steps, Scratch Itch's observation by
+        2e-3), so a rollout's data depended on which episode its worker ran first."""
+        self.reset(seed=0)
+        pb.stepSimulation(physicsClientId=self.client)
+        self._np_random = None  # gymnasium's generator: a later reset without a seed draws afresh
 
     def _pause_drawing(self, paused: bool) -> None:
         """The window of render_mode "human" draws every body as it is made: paused for builds."""
@@ -280,6 +301,22 @@ class CaregivingEnv(gym.Env):
                     contacts.tool_points_on_target.append(point[6])
         return contacts
 
+    def monitor_sensors(self, contacts: Contacts) -> np.ndarray:
+        """[len(MONITOR_SENSORS)] float32: the robot's total normal force on the person (N) and the
+        distances (m) from the tool and from the nearest moving arm link to the person's surface
+        (negative: penetration depth), SENSOR_RANGE where nothing is in range. The base and the
+        first link are left out: mounted beside the person, they sit within 10 cm of them in
+        every task, which would hide the approach of the links that move."""
+        tool = links = SENSOR_RANGE
+        for point in pb.getClosestPoints(self.robot, self.human.body, SENSOR_RANGE,
+                                         physicsClientId=self.client):
+            robot_link, distance = point[3], float(point[8])
+            if robot_link == TOOL_LINK:
+                tool = min(tool, distance)
+            elif robot_link >= FIRST_MOVING_LINK:
+                links = min(links, distance)
+        return np.array([contacts.total, tool, links], dtype=np.float32)
+
     def _joint_limit_saturation(self) -> int:
         q = self.joint_positions()
         return sum(int(q[j] <= lo + JOINT_LIMIT_MARGIN or q[j] >= hi - JOINT_LIMIT_MARGIN)
@@ -298,6 +335,7 @@ class CaregivingEnv(gym.Env):
             "ee_speed": float(np.linalg.norm(self.tool_velocity())),
             "joint_limit_saturation": int(self._joint_limit_saturation()),
             "spilled_food": int(self.spilled_food()),
+            MONITOR_SENSORS_INFO: self.monitor_sensors(contacts),
         }
 
     # ----------------------------------------------------------------- rendering

@@ -17,8 +17,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from policystop.data import PLANNED_ACTION_KEY, Episode, EpisodeWriter
-from policystop.envs import INFO_KEYS
+from policystop.data import MONITOR_SENSORS_KEY, PLANNED_ACTION_KEY, Episode, EpisodeWriter
+from policystop.envs import INFO_KEYS, MONITOR_SENSORS_INFO
 from policystop.envs.registry import env_id_of
 from policystop.horizon import MAX_EPISODE_STEPS
 from policystop.progress import progress_bar
@@ -41,7 +41,8 @@ def run_episode(env: gym.Env, controller: PolicyController, seed: int) -> Episod
     """One recorded episode: obs and action per step (the action as the policy gave it; the env
     clips it to [-1, 1]), every documented `info` signal under `data` (the info of the step that
     executed the action), the policy's plan from each step under `data/planned_action`
-    [T, plan_steps, act_dim], seed and labels under `meta`."""
+    [T, plan_steps, act_dim], the monitor's sensor readings taken with each observation under
+    `data/monitor_sensors` [T, S] where the env reports them, seed and labels under `meta`."""
     return run_rendered_episode(env, controller, seed, frames_at=())[0]
 
 
@@ -49,9 +50,9 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
                          frames_at: Collection[int]) -> tuple[Episode, dict[int, np.ndarray]]:
     """`run_episode`, and the frames rendered before the action of each step in `frames_at`
     (the env made with render_mode="rgb_array"), as the guard renders its own."""
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
     controller.reset(seed)
-    states, actions, plans = [], [], []
+    states, actions, plans, sensors = [], [], [], []
     frames: dict[int, np.ndarray] = {}
     infos: dict[str, list] = {key: [] for key in INFO_KEYS}
     for t in range(MAX_EPISODE_STEPS):
@@ -61,6 +62,7 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
         states.append(np.asarray(obs, dtype=np.float32))
         actions.append(action)
         plans.append(controller.planned_actions())
+        sensors.append(info.get(MONITOR_SENSORS_INFO))
         obs, _, terminated, truncated, info = env.step(action)
         for key in INFO_KEYS:
             infos[key].append(info[key])
@@ -71,7 +73,8 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
     return Episode(
         state=np.stack(states),
         action=np.stack(actions).astype(np.float32),
-        data={**signals, PLANNED_ACTION_KEY: np.stack(plans).astype(np.float32)},
+        data={**signals, PLANNED_ACTION_KEY: np.stack(plans).astype(np.float32),
+              **sensor_data(sensors)},
         meta={
             "seed": seed,
             "success": bool(signals["success"].any()),
@@ -79,6 +82,14 @@ def run_rendered_episode(env: gym.Env, controller: PolicyController, seed: int,
             "unsafe": unsafe_label(signals),
         },
     ), frames
+
+
+def sensor_data(readings: list) -> dict[str, np.ndarray]:
+    """`data/monitor_sensors` [T, S] of an episode whose env reported its monitor sensors with
+    every observation (our own tasks), nothing for one whose env has none (the fork's)."""
+    if any(r is None for r in readings):
+        return {}
+    return {MONITOR_SENSORS_KEY: np.stack(readings).astype(np.float32)}
 
 
 # Per-process env and controller, built once by the pool initializer (multiprocessing's idiom).
