@@ -142,5 +142,5 @@ def test_overrides_merge_per_kind():
     assert small.detector_config("bed_bathing", "progress_lag") == {
         **presets.BED_BATHING_PROGRESS_RATE["bed_bathing"]["progress_lag"], "epochs": 4000}
     assert small.detector_config("arm_manipulation", "force_forecast") == {
-        "target": "safety_margin"}
+        "target": "safety_margin", "sensors": True}
     assert PRESETS["paper"].detector_config("bed_bathing", "progress_lag").get("epochs") is None

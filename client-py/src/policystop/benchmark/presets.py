@@ -138,9 +138,13 @@ def per_task(values: dict) -> dict:
 # Arm Manipulation's harm is the robot's total force on the person, mostly its links', which the
 # observation lacks: the force forecast learns the safety margin from the dynamics rollouts'
 # recorded signals instead of the tool's force (validation, embedded default: 33 of 53 unsafe
-# calibration rollouts stopped before harm against 15; docs/results/stop-before-harm.md). Our task
-# only: the fork's was not validated with it.
-ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_margin"}}}
+# calibration rollouts stopped before harm against 15; docs/results/stop-before-harm.md), and
+# reads the monitor's own sensors, the contact force and the links' clearance (validation,
+# alpha 0.05, 600 calibration and 1000 dynamics rollouts: 94 of 171 unsafe stopped before harm
+# against 85, 155 of 340 failures by step 100 against 136; "The monitor's own sensors"). Our task
+# only: the fork's was not validated with it, and its env has no such sensors.
+ARM_SAFETY_MARGIN = {"arm_manipulation": {"force_forecast": {"target": "safety_margin",
+                                                             "sensors": True}}}
 # Bed Bathing's progress lag is scored as the rate since the task began: how long the approach
 # takes varies between successes, and as the share left to do their slowest set every threshold
 # (validation, embedded default, seed 2's 1000 calibration rollouts: 302 of 652 failures stopped
