@@ -12,7 +12,7 @@ from policystop.benchmark.pipeline import detector_stage
 from policystop.benchmark.presets import PRESETS, BenchmarkConfig
 from policystop.benchmark.stages import TaskPaths
 
-OVERRIDE = {"arm_manipulation": {"force_forecast": {"target": "safety_margin"}}}
+OVERRIDE = {"arm_manipulation": {"force_forecast": {"target": "safety_margin", "sensors": True}}}
 
 
 def stage_config(tmp_path, preset_name: str, task: str) -> dict:
@@ -30,7 +30,7 @@ def test_an_override_changes_its_task_only(tmp_path, monkeypatch):
     # the other task keeps the parameters of a preset without overrides: its stage is not redone
     assert (stage_config(tmp_path, "overridden", "feeding")
             == stage_config(tmp_path, "plain", "feeding"))
-    # the embedded default forecasts the safety margin on Arm Manipulation only
+    # the embedded default forecasts the safety margin with the sensors on Arm Manipulation only
     assert stage_config(tmp_path, "small", "arm_manipulation") == stage_config(
         tmp_path, "overridden", "arm_manipulation")
     assert stage_config(tmp_path, "small", "feeding")["target"] == "tool_force"
